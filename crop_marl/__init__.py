@@ -1,0 +1,45 @@
+"""crop_marl: CROP (Compact Reshaped Observation Processing) for multi-agent gridworlds.
+
+Environments::
+
+    import crop_marl
+    par = crop_marl.parallel_env("HoleyGrid", observation="radius")   # PettingZoo Parallel
+    aec = crop_marl.env("Mazes7", observation="object")                # PettingZoo AEC
+    gym = gymnasium.make("crop_marl/Maze7-v0", observation="action")   # Gymnasium, one agent
+"""
+
+from __future__ import annotations
+
+from .augment import Rad
+from .crop import Action, Composed, Full, Object, Radius, make_observation
+from .grid import Layout, LayoutError, load_layout, parse_layout
+from .gym_env import GridEnv, register_all
+from .parallel_env import GridParallelEnv, env, parallel_env, raw_env
+from .registry import EnvSpec, get_spec, names
+
+__version__ = "0.1.0"
+
+GYM_IDS = register_all()
+
+__all__ = [
+    "Action",
+    "Composed",
+    "EnvSpec",
+    "Full",
+    "GYM_IDS",
+    "GridEnv",
+    "GridParallelEnv",
+    "Layout",
+    "LayoutError",
+    "Object",
+    "Rad",
+    "Radius",
+    "env",
+    "get_spec",
+    "load_layout",
+    "make_observation",
+    "names",
+    "parallel_env",
+    "parse_layout",
+    "raw_env",
+]

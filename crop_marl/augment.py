@@ -1,0 +1,113 @@
+"""RAD: the data-augmentation baseline on Full Observation (Laskin et al. 2020, as the paper adapts it).
+
+One augmentation of a (rows, cols) grid is, in order:
+
+1. a random crop to ``round(crop · side)`` of each side (84%: 7→6, 9→8, 11→9);
+2. a random translation of that crop back into a grid of the full shape, the rest filled with −1;
+3. a random cutout: a patch of ``int(0.04·side) … int(0.24·side)`` cells a side (0–1 at 7, 0–2 at
+   11) at a random place, filled with −1.
+
+Every draw comes from the ``numpy.random.Generator`` passed in — the env's seeded ``np_random``
+inside this project — so a seed reproduces the same augmentations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+from gymnasium.spaces import Box
+from numpy.typing import NDArray
+
+from .crop import OBS_DTYPE, ObservationType
+from .grid import MAX_CODE
+
+FILL = -1
+
+
+def rad_sizes(
+    shape: tuple[int, int], crop: float = 0.84, cutout: tuple[float, float] = (0.04, 0.24)
+) -> tuple[tuple[int, int], tuple[tuple[int, int], tuple[int, int]]]:
+    """The crop size and the inclusive cutout side ranges for a grid of ``shape``.
+
+    Returns:
+        ((crop_rows, crop_cols), ((cut_rows_min, cut_rows_max), (cut_cols_min, cut_cols_max)))
+    """
+    crop_size = (max(1, round(crop * shape[0])), max(1, round(crop * shape[1])))
+    cut = tuple((int(cutout[0] * s), int(cutout[1] * s)) for s in shape)
+    return crop_size, cut  # type: ignore[return-value]
+
+
+def rad(
+    full_obs: NDArray[Any],
+    rng: np.random.Generator,
+    crop: float = 0.84,
+    cutout: tuple[float, float] = (0.04, 0.24),
+) -> NDArray[np.int8]:
+    """One random crop + translate + cutout of ``full_obs``; same shape, −1 where nothing is seen."""
+    rows, cols = full_obs.shape
+    (ch, cw), ((h0, h1), (w0, w1)) = rad_sizes((rows, cols), crop, cutout)
+    # One call for all six uniform draws: rng.integers with array bounds costs ~10x more here.
+    u = rng.random(6)
+    i, j = int(u[0] * (rows - ch + 1)), int(u[1] * (cols - cw + 1))
+    y0, x0 = int(u[2] * (rows - ch + 1)), int(u[3] * (cols - cw + 1))
+    h, w = h0 + int(u[4] * (h1 - h0 + 1)), w0 + int(u[5] * (w1 - w0 + 1))
+    out = np.full((rows, cols), FILL, dtype=OBS_DTYPE)
+    out[y0 : y0 + ch, x0 : x0 + cw] = full_obs[i : i + ch, j : j + cw]
+    # the cutout's place is drawn after its size, uniformly over the cells it fits
+    v = rng.random(2)
+    y, x = int(v[0] * (rows - h + 1)), int(v[1] * (cols - w + 1))
+    out[y : y + h, x : x + w] = FILL
+    return out
+
+
+@dataclass(frozen=True)
+class Rad(ObservationType):
+    """RAD on Full Observation, seeded from the env's generator.
+
+    Attributes:
+        crop: share of each side kept by the random crop, in (0, 1].
+        cutout: [low, high) share of each side for the cutout patch, 0 <= low <= high < 1.
+        augment: False gives the un-augmented grid in RAD's space (for evaluating without it).
+        seed: seeds this object's own generator when used outside the project's envs
+            (as a supersuit transform); the envs pass their ``np_random`` instead.
+    """
+
+    crop: float = 0.84
+    cutout: tuple[float, float] = (0.04, 0.24)
+    augment: bool = True
+    seed: int | None = None
+    name: ClassVar[str] = "rad"
+    params: ClassVar[dict[str, str]] = {
+        "crop": "share of each side kept, in (0, 1], default 0.84",
+        "cutout": "(low, high) share of each side, 0 <= low <= high < 1, default (0.04, 0.24)",
+        "augment": "bool, default true (false: plain grid in RAD's space)",
+        "seed": "int, only for use outside the project's envs",
+    }
+    size_independent: ClassVar[bool] = False
+    stochastic: ClassVar[bool] = True
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.crop, (int, float)) or not 0 < self.crop <= 1:
+            raise ValueError(f"RAD crop must be a share in (0, 1] of each side, got {self.crop!r}")
+        cut = tuple(self.cutout) if isinstance(self.cutout, (list, tuple)) else None
+        if cut is None or len(cut) != 2 or not 0 <= cut[0] <= cut[1] < 1:
+            raise ValueError(
+                f"RAD cutout must be (low, high) with 0 <= low <= high < 1, got {self.cutout!r}"
+            )
+        object.__setattr__(self, "cutout", (float(cut[0]), float(cut[1])))
+        object.__setattr__(self, "_rng", np.random.default_rng(self.seed))
+
+    def space(self, full: Box, agent: Any = None) -> Box:
+        return Box(FILL, MAX_CODE, shape=full.shape, dtype=OBS_DTYPE)
+
+    def observe(self, full_obs, pos, rng):
+        if not self.augment:
+            return full_obs.astype(OBS_DTYPE, copy=True)
+        return rad(full_obs, self._rng if rng is None else rng, self.crop, self.cutout)
+
+    def describe(self) -> str:
+        return f"rad(crop={self.crop},cutout={self.cutout[0]}-{self.cutout[1]})" + (
+            "" if self.augment else "[unaugmented]"
+        )

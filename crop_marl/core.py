@@ -1,0 +1,147 @@
+"""What the PettingZoo and Gymnasium views share: one environment's layouts, engine and observation.
+
+A :class:`GridCore` resolves the options of an environment once (its spec, agent count, start
+cells, observation type and spaces), draws a layout and the starts at each reset from the
+generator it is given, and turns the engine's state into each agent's observation and info.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+from gymnasium.spaces import Box
+from numpy.typing import NDArray
+
+from .crop import ObservationSpec, ObservationType, full_space, make_observation
+from .engine import BLOCKED_BY_AGENT, FELL_IN_HOLE, REACHED_GOAL, GridWorld
+from .grid import OTHER, Layout, extra_starts, free_cells, shortest_path
+from .registry import EnvSpec, get_spec
+
+MAX_STEPS_LIMIT = 100_000
+
+
+@lru_cache(maxsize=256)
+def _starts(layout: Layout, n_agents: int) -> NDArray[np.int64]:
+    if n_agents == len(layout.starts):
+        return layout.starts
+    return extra_starts(layout, n_agents)
+
+
+@lru_cache(maxsize=256)
+def _start_cells(layout: Layout) -> NDArray[np.int64]:
+    """Field cells from which a goal can be reached: where random starts may fall."""
+    cells = [c for c in free_cells(layout.grid) if shortest_path(layout.grid, tuple(c)) is not None]
+    return np.array(cells, dtype=np.int64)
+
+
+@lru_cache(maxsize=64)
+def _features(layouts: tuple[Layout, ...]) -> frozenset[int]:
+    return frozenset().union(*(layout.features for layout in layouts))
+
+
+def _check_int(name: str, value: Any, low: int, high: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
+        raise ValueError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
+    return int(value)
+
+
+class GridCore:
+    """One environment's resolved options and live state.
+
+    Args:
+        env: a registered name (``crop_marl.registry.names()``), a layout file path, or a spec.
+        observation: any observation spec (:func:`crop_marl.crop.make_observation`).
+        n_agents: agents on the grid; default the layout's ``A`` count. Extra agents start on
+            free cells of column 1, then 2, …; fewer take the first starts in reading order.
+        max_steps: truncation limit; default the registry's.
+        random_start: start every agent on a random free cell at each reset.
+
+    Raises:
+        ValueError: an unknown env, a bad option value (naming the option and what is allowed).
+    """
+
+    def __init__(
+        self,
+        env: str | EnvSpec = "HoleyGrid",
+        observation: ObservationSpec = None,
+        n_agents: int | None = None,
+        max_steps: int | None = None,
+        random_start: bool = False,
+    ):
+        self.spec = env if isinstance(env, EnvSpec) else get_spec(str(env))
+        self.layouts = self.spec.layouts
+        shape = self.layouts[0].shape
+        capacity = len(_start_cells(self.layouts[0]))
+        n = self.spec.n_agents if n_agents is None else n_agents
+        self.n_agents = _check_int("n_agents", n, 1, capacity)
+        self.max_steps = _check_int(
+            "max_steps", self.spec.max_steps if max_steps is None else max_steps, 1, MAX_STEPS_LIMIT
+        )
+        if not isinstance(random_start, bool):
+            raise ValueError(f"random_start must be True or False, got {random_start!r}")
+        self.random_start = random_start
+        features = _features(self.layouts) | ({OTHER} if self.n_agents > 1 else set())
+        self.features = frozenset(features)
+        self.observation: ObservationType = make_observation(observation).for_env(self.features)
+        self.full_space: Box = full_space(shape)
+        self.observation_space: Box = self.observation.space(self.full_space)
+        self.world = GridWorld(self.n_agents, self.max_steps)
+        self.layout = self.layouts[0]
+
+    def reset(self, rng: np.random.Generator, options: dict[str, Any] | None = None) -> None:
+        """Draw a layout (from a pool) and start cells, and start a new episode.
+
+        Options:
+            layout_index: which layout of the pool (default: drawn from ``rng``).
+            starts: (n_agents, 2) start cells, overriding the default and ``random_start``.
+        """
+        options = options or {}  # other keys are ignored, as PettingZoo's API test expects
+        if "layout_index" in options:
+            index = _check_int("layout_index", options["layout_index"], 0, len(self.layouts) - 1)
+        else:
+            index = int(rng.integers(len(self.layouts))) if len(self.layouts) > 1 else 0
+        self.layout = layout = self.layouts[index]
+        if "starts" in options:
+            starts = self._check_starts(layout, options["starts"])
+        elif self.random_start:
+            cells = _start_cells(layout)
+            starts = cells[np.sort(rng.choice(len(cells), self.n_agents, replace=False))]
+        else:
+            starts = _starts(layout, self.n_agents)
+        self.world.reset(layout, starts)
+
+    def _check_starts(self, layout: Layout, starts: Any) -> NDArray[np.int64]:
+        arr = np.asarray(starts)
+        if arr.shape != (self.n_agents, 2) or not np.issubdtype(arr.dtype, np.integer):
+            raise ValueError(
+                f"starts must be {self.n_agents} (row, col) integer pairs, got {starts!r}"
+            )
+        allowed = {tuple(c) for c in _start_cells(layout).tolist()}
+        cells = [tuple(int(v) for v in row) for row in arr]
+        for cell in cells:
+            if cell not in allowed:
+                raise ValueError(f"start {cell} is not a free cell that can reach a goal")
+        if len(set(cells)) != len(cells):
+            raise ValueError(f"starts must be distinct cells, got {cells}")
+        return arr.astype(np.int64)
+
+    def observe(self, i: int, rng: np.random.Generator) -> NDArray[Any]:
+        """Agent ``i``'s observation of the current state."""
+        world = self.world
+        view = world.view(i)
+        obs = self.observation.observe(view, world.positions[i], rng)
+        world.unview(i)
+        return obs
+
+    def info(self, i: int, terminated: bool, truncated: bool) -> dict[str, Any]:
+        event = self.world.events[i]
+        info = {
+            "is_success": event == REACHED_GOAL,
+            "fell_in_hole": event == FELL_IN_HOLE,
+            "TimeLimit.truncated": truncated and not terminated,
+        }
+        if self.n_agents > 1:
+            info["blocked"] = event == BLOCKED_BY_AGENT
+        return info

@@ -1,0 +1,453 @@
+"""CROP: the agent-centric observation functions of the paper, and Full Observation.
+
+Each type is a pure function of one agent's *full observation* — the (rows, cols) grid of cell
+codes in which the observing agent is AGENT (2) and any other agent OTHER (5):
+
+======== =========================================================== ===================
+type     output                                                      shape
+======== =========================================================== ===================
+full     the grid unchanged                                          (rows, cols)
+radius   the (2ρ+1)-window centred on the agent, padded with Wall     (2ρr+1, 2ρc+1)
+action   the codes of the cells the moves μ lead to                  (len(μ),)
+object   offsets to the η nearest cells of each type in O, per type  (len(O)·η, 2)
+======== =========================================================== ===================
+
+Every type is a small frozen object with three faces:
+
+- ``obs_type(full_obs)`` — the pure function, which finds the agent by its code. It also takes
+  ``(obs, space)`` and ``(obs, space, agent)``, so an instance is a ready transform for supersuit's
+  ``observation_lambda_v0`` on anyone's PettingZoo or Gymnasium env::
+
+      crop = Radius(2)
+      env = supersuit.observation_lambda_v0(env, crop, crop.space)
+
+- ``obs_type.space(full_space)`` — the matching ``Box`` (exact low, high, dtype and shape).
+- ``obs_type.observe(full_obs, pos, rng)`` — the same function given the agent's cell, which the
+  project's envs know; this skips the search.
+
+The module-level functions (:func:`radius`, :func:`action`, :func:`object_offsets`) are the plain
+functional forms. RAD lives in :mod:`crop_marl.augment`; :func:`make_observation` builds any type
+from a name, a dict of parameters or a list (a composition).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Any, ClassVar
+
+import numpy as np
+from gymnasium.spaces import Box
+from numpy.typing import NDArray
+
+from .grid import AGENT, CODE_NAMES, CODES_BY_NAME, FIELD, GOAL, HOLE, MAX_CODE, MAX_SIDE, WALL
+
+OBS_DTYPE = np.int8
+Pos = tuple[int, int]
+DEFAULT_MOVES: tuple[Pos, ...] = ((-1, 0), (0, 1), (1, 0), (0, -1))
+HOLEY_OBJECTS: tuple[int, ...] = (WALL, FIELD, GOAL, HOLE)
+OFFSET_BOUND = MAX_SIDE - 1
+
+
+def full_space(shape: tuple[int, int]) -> Box:
+    """The Box of a full observation of a (rows, cols) grid: every cell code, agents included.
+
+    The bounds hold all codes whether or not the env has other agents, so a Full policy trained
+    with one agent still loads on a multi-agent env of the same size.
+    """
+    return Box(0, MAX_CODE, shape=shape, dtype=OBS_DTYPE)
+
+
+def locate_agent(full_obs: NDArray[Any]) -> Pos:
+    """(row, col) of the observing agent (code 2).
+
+    Raises:
+        ValueError: no cell holds the agent code.
+    """
+    flat = int(np.argmax(full_obs == AGENT))
+    if full_obs.flat[flat] != AGENT:
+        raise ValueError(f"no agent (code {AGENT}) in the observation of shape {full_obs.shape}")
+    return divmod(flat, full_obs.shape[1])
+
+
+def radius(full_obs: NDArray[Any], rho: Pos = (2, 2), pos: Pos | None = None) -> NDArray[np.int8]:
+    """The (2ρr+1, 2ρc+1) window centred on the agent; cells beyond the grid are Wall."""
+    r, c = locate_agent(full_obs) if pos is None else pos
+    pr, pc = rho
+    rows, cols = full_obs.shape
+    out = np.zeros((2 * pr + 1, 2 * pc + 1), dtype=OBS_DTYPE)  # zeros are Wall
+    r0, r1, c0, c1 = max(r - pr, 0), min(r + pr + 1, rows), max(c - pc, 0), min(c + pc + 1, cols)
+    out[r0 - r + pr : r1 - r + pr, c0 - c + pc : c1 - c + pc] = full_obs[r0:r1, c0:c1]
+    return out
+
+
+def action(
+    full_obs: NDArray[Any], moves: Sequence[Pos] = DEFAULT_MOVES, pos: Pos | None = None
+) -> NDArray[np.int8]:
+    """(len(moves),) the codes of the cells each move leads to; beyond the grid is Wall."""
+    r, c = locate_agent(full_obs) if pos is None else pos
+    rows, cols = full_obs.shape
+    return np.array(
+        [
+            full_obs[r + dr, c + dc] if 0 <= r + dr < rows and 0 <= c + dc < cols else WALL
+            for dr, dc in moves
+        ],
+        dtype=OBS_DTYPE,
+    )
+
+
+@lru_cache(maxsize=8192)
+def _nearest_first(shape: tuple[int, int], pos: Pos) -> tuple[NDArray[np.intp], NDArray[np.int8]]:
+    """Every cell ordered nearest first from ``pos`` (Euclidean, ties in reading order).
+
+    Returns:
+        order: (rows·cols,) flat cell indices; offsets: (rows·cols, 2) their (row, col) − pos.
+    """
+    rows, cols = np.divmod(np.arange(shape[0] * shape[1]), shape[1])
+    order = np.argsort((rows - pos[0]) ** 2 + (cols - pos[1]) ** 2, kind="stable")
+    offsets = np.stack([rows[order] - pos[0], cols[order] - pos[1]], axis=1).astype(OBS_DTYPE)
+    order.setflags(write=False)
+    offsets.setflags(write=False)
+    return order, offsets
+
+
+def object_offsets(
+    full_obs: NDArray[Any],
+    objects: Sequence[int] = HOLEY_OBJECTS,
+    eta: int = 1,
+    pos: Pos | None = None,
+) -> NDArray[np.int8]:
+    """(len(objects)·η, 2) offsets ``cell − agent`` to the η nearest cells of each type.
+
+    Types come in the order given, each with its η cells nearest first (Euclidean distance, ties
+    in reading order). With fewer than η cells of a type its nearest ones repeat; with none at
+    all its rows are (0, 0).
+    """
+    pos = locate_agent(full_obs) if pos is None else pos
+    order, offsets = _nearest_first(full_obs.shape, pos)
+    codes = full_obs.ravel()[order]
+    types = np.asarray(objects)
+    hits = codes[None, :] == types[:, None]  # (types, cells), cells nearest first
+    if eta == 1:
+        first = hits.argmax(axis=1)
+        found = hits[np.arange(len(types)), first]
+        return offsets[first] * found[:, None].astype(OBS_DTYPE)
+    out = np.zeros((len(types) * eta, 2), dtype=OBS_DTYPE)
+    for k in range(len(types)):
+        idx = np.flatnonzero(hits[k])[:eta]
+        if len(idx):
+            out[k * eta : (k + 1) * eta] = offsets[np.resize(idx, eta)]
+    return out
+
+
+class ObservationType:
+    """An observation function with its space; see the module docstring for the three faces."""
+
+    name: ClassVar[str]
+    params: ClassVar[dict[str, str]]
+    """Parameter name → what it takes, for error messages and ``--help``."""
+    size_independent: ClassVar[bool] = True
+    stochastic: ClassVar[bool] = False
+
+    def space(self, full: Box, agent: Any = None) -> Box:
+        raise NotImplementedError
+
+    def observe(self, full_obs: NDArray[Any], pos: Pos, rng: np.random.Generator | None) -> NDArray:
+        raise NotImplementedError
+
+    def for_env(self, features: frozenset[int]) -> ObservationType:
+        """This type with any default that depends on the env (the cell codes it can hold) filled in."""
+        return self
+
+    def __call__(self, full_obs: NDArray[Any], space: Box | None = None, agent: Any = None):
+        return self.observe(full_obs, locate_agent(full_obs), None)
+
+    def describe(self) -> str:
+        return self.name
+
+
+@dataclass(frozen=True)
+class Full(ObservationType):
+    """Full Observation (FO): the grid itself, (rows, cols)."""
+
+    name: ClassVar[str] = "full"
+    params: ClassVar[dict[str, str]] = {}
+    size_independent: ClassVar[bool] = False
+
+    def space(self, full: Box, agent: Any = None) -> Box:
+        return full
+
+    def observe(self, full_obs, pos, rng):
+        return full_obs.copy()
+
+    def __call__(self, full_obs, space=None, agent=None):
+        return np.array(full_obs, dtype=OBS_DTYPE)
+
+
+def _pair(name: str, value: Any) -> Pos:
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        value = (value, value)
+    if (
+        not isinstance(value, (tuple, list))
+        or len(value) != 2
+        or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in value)
+        or min(value) < 0
+    ):
+        raise ValueError(f"{name} must be an integer >= 0 or a pair of them, got {value!r}")
+    return int(value[0]), int(value[1])
+
+
+@dataclass(frozen=True)
+class Radius(ObservationType):
+    """Radius CROP: the (2ρ+1)-window around the agent, padded with Wall (paper: ρ=(2,2))."""
+
+    rho: Pos = (2, 2)
+    name: ClassVar[str] = "radius"
+    params: ClassVar[dict[str, str]] = {"rho": "int >= 0 or (rows, cols), default 2"}
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "rho", _pair("rho", self.rho))
+
+    def space(self, full: Box, agent: Any = None) -> Box:
+        return Box(0, MAX_CODE, shape=(2 * self.rho[0] + 1, 2 * self.rho[1] + 1), dtype=OBS_DTYPE)
+
+    def observe(self, full_obs, pos, rng):
+        return radius(full_obs, self.rho, pos)
+
+    def describe(self) -> str:
+        return f"radius(rho={self.rho[0]},{self.rho[1]})"
+
+
+@dataclass(frozen=True)
+class Action(ObservationType):
+    """Action CROP: the codes of the cells the moves μ lead to (paper: the four moves)."""
+
+    moves: tuple[Pos, ...] = DEFAULT_MOVES
+    name: ClassVar[str] = "action"
+    params: ClassVar[dict[str, str]] = {"moves": "list of (drow, dcol) pairs, default the 4 moves"}
+
+    def __post_init__(self) -> None:
+        moves = self.moves
+        ok = isinstance(moves, (list, tuple)) and len(moves) > 0
+        if ok:
+            try:
+                moves = tuple(_pair_signed(m) for m in moves)
+            except ValueError:
+                ok = False
+        if not ok:
+            raise ValueError(f"moves must be a non-empty list of (drow, dcol) pairs, got {moves!r}")
+        object.__setattr__(self, "moves", moves)
+
+    def space(self, full: Box, agent: Any = None) -> Box:
+        return Box(0, MAX_CODE, shape=(len(self.moves),), dtype=OBS_DTYPE)
+
+    def observe(self, full_obs, pos, rng):
+        return action(full_obs, self.moves, pos)
+
+
+def _pair_signed(value: Any) -> Pos:
+    if (
+        isinstance(value, (tuple, list))
+        and len(value) == 2
+        and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in value)
+    ):
+        return int(value[0]), int(value[1])
+    raise ValueError(f"not a (drow, dcol) pair: {value!r}")
+
+
+def _object_code(value: Any) -> int:
+    code = CODES_BY_NAME.get(value) if isinstance(value, str) else value
+    allowed = [n for c, n in CODE_NAMES.items() if c != AGENT]
+    if not isinstance(code, (int, np.integer)) or code not in CODE_NAMES or code == AGENT:
+        raise ValueError(f"object type {value!r} is not one of {allowed} (or their codes)")
+    return int(code)
+
+
+@dataclass(frozen=True)
+class Object(ObservationType):
+    """Object CROP: offsets to the η nearest cells of each object type in O.
+
+    ``objects=None`` means every feature the env can hold except the observing agent, filled in
+    by :meth:`for_env` (holey grids: Wall, Field, Goal, Hole; mazes: Wall, Field, Goal; several
+    agents add Other). Used on its own, unbound, it takes the holey default.
+    """
+
+    eta: int = 1
+    objects: tuple[int, ...] | None = None
+    name: ClassVar[str] = "object"
+    params: ClassVar[dict[str, str]] = {
+        "eta": "int >= 1, default 1",
+        "objects": "list of wall/field/goal/hole/other, default: all the env holds",
+    }
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.eta, (int, np.integer)) or isinstance(self.eta, bool) or self.eta < 1:
+            raise ValueError(f"eta must be an integer >= 1, got {self.eta!r}")
+        if self.objects is not None:
+            if isinstance(self.objects, str) or not self.objects:
+                raise ValueError(f"objects must be a non-empty list of types, got {self.objects!r}")
+            codes = tuple(_object_code(o) for o in self.objects)
+            if len(set(codes)) != len(codes):
+                raise ValueError(f"objects lists a type twice: {self.objects!r}")
+            object.__setattr__(self, "objects", codes)
+
+    @property
+    def types(self) -> tuple[int, ...]:
+        return HOLEY_OBJECTS if self.objects is None else self.objects
+
+    def for_env(self, features: frozenset[int]) -> Object:
+        if self.objects is not None:
+            return self
+        return Object(self.eta, tuple(sorted(features - {AGENT})))
+
+    def space(self, full: Box, agent: Any = None) -> Box:
+        shape = (len(self.types) * self.eta, 2)
+        return Box(-OFFSET_BOUND, OFFSET_BOUND, shape=shape, dtype=OBS_DTYPE)
+
+    def observe(self, full_obs, pos, rng):
+        return object_offsets(full_obs, self.types, self.eta, pos)
+
+    def describe(self) -> str:
+        names = "/".join(CODE_NAMES[c] for c in self.types)
+        return f"object(eta={self.eta},objects={names})"
+
+
+@dataclass(frozen=True)
+class Composed(ObservationType):
+    """Several types concatenated into one flat vector, in the order given."""
+
+    parts: tuple[ObservationType, ...] = field(default=())
+    name: ClassVar[str] = "composed"
+    params: ClassVar[dict[str, str]] = {}
+
+    def __post_init__(self) -> None:
+        if len(self.parts) < 1:
+            raise ValueError("a composition needs at least one observation type")
+
+    @property
+    def size_independent(self) -> bool:  # type: ignore[override]
+        return all(p.size_independent for p in self.parts)
+
+    @property
+    def stochastic(self) -> bool:  # type: ignore[override]
+        return any(p.stochastic for p in self.parts)
+
+    def for_env(self, features):
+        return Composed(tuple(p.for_env(features) for p in self.parts))
+
+    def space(self, full: Box, agent: Any = None) -> Box:
+        spaces = [p.space(full) for p in self.parts]
+        low = np.concatenate([s.low.ravel() for s in spaces])
+        high = np.concatenate([s.high.ravel() for s in spaces])
+        return Box(low, high, dtype=OBS_DTYPE)
+
+    def observe(self, full_obs, pos, rng):
+        return np.concatenate([p.observe(full_obs, pos, rng).ravel() for p in self.parts])
+
+    def describe(self) -> str:
+        return "+".join(p.describe() for p in self.parts)
+
+
+def _types() -> dict[str, type[ObservationType]]:
+    from .augment import Rad  # RAD builds on this module
+
+    return {t.name: t for t in (Full, Radius, Action, Object, Rad)}
+
+
+ALIASES = {"fo": "full", "r": "radius", "a": "action", "o": "object", "r-crop": "radius"}
+
+
+def valid_observations() -> str:
+    """One line per type with its parameters, for error messages and help."""
+    lines = []
+    for name, cls in _types().items():
+        params = ", ".join(f"{k}: {v}" for k, v in cls.params.items()) or "no parameters"
+        lines.append(f"  {name} ({params})")
+    return "\n".join(lines)
+
+
+ObservationSpec = str | dict[str, Any] | ObservationType | Sequence[Any] | None
+
+
+def make_observation(spec: ObservationSpec) -> ObservationType:
+    """Any observation type from a name, a dict, an instance or a list (composition).
+
+    Examples:
+        >>> make_observation("radius")
+        Radius(rho=(2, 2))
+        >>> make_observation({"type": "object", "eta": 2}).eta
+        2
+        >>> make_observation("radius+action").describe()
+        'radius(rho=2,2)+action'
+
+    Raises:
+        ValueError: an unknown type or parameter, or a bad parameter value; the message lists
+            the valid types and their parameters.
+    """
+    if spec is None:
+        return Full()
+    if isinstance(spec, ObservationType):
+        return spec
+    if isinstance(spec, str) and "+" in spec:
+        spec = spec.split("+")
+    if isinstance(spec, (list, tuple)):
+        return Composed(tuple(make_observation(s) for s in spec))
+    if isinstance(spec, str):
+        spec = {"type": spec}
+    if not isinstance(spec, dict) or "type" not in spec:
+        raise ValueError(
+            f"observation must be a name, a dict with 'type', or a list, got {spec!r}; "
+            f"valid types:\n{valid_observations()}"
+        )
+    params = dict(spec)
+    name = str(params.pop("type")).strip().lower()
+    name = ALIASES.get(name, name)
+    types = _types()
+    if name not in types:
+        raise ValueError(f"unknown observation type {name!r}; valid types:\n{valid_observations()}")
+    cls = types[name]
+    unknown = set(params) - set(cls.params)
+    if unknown:
+        raise ValueError(
+            f"observation {name!r} has no parameter {sorted(unknown)}; valid types:\n"
+            f"{valid_observations()}"
+        )
+    if "moves" in params and isinstance(params["moves"], list):
+        params["moves"] = tuple(tuple(m) if isinstance(m, list) else m for m in params["moves"])
+    if "rho" in params and isinstance(params["rho"], list):
+        params["rho"] = tuple(params["rho"])
+    if "objects" in params and isinstance(params["objects"], list):
+        params["objects"] = tuple(params["objects"])
+    return cls(**params)
+
+
+def parse_observation_arg(text: str) -> ObservationSpec:
+    """The CLI form: ``radius``, ``radius:rho=3``, ``object:eta=2``, ``radius+action``.
+
+    Values are integers, or comma-separated lists of integers or names.
+    """
+    parts = []
+    for part in text.split("+"):
+        name, _, args = part.partition(":")
+        spec: dict[str, Any] = {"type": name}
+        for item in filter(None, args.split(";")):
+            key, eq, value = item.partition("=")
+            if not eq:
+                raise ValueError(f"observation parameter {item!r} is not key=value (in {text!r})")
+            spec[key.strip()] = _parse_value(key.strip(), value.strip())
+        parts.append(spec)
+    return parts[0] if len(parts) == 1 else parts
+
+
+def _parse_value(key: str, value: str) -> Any:
+    if key == "moves":
+        nums = [int(v) for v in value.replace("(", "").replace(")", "").split(",")]
+        if len(nums) % 2:
+            raise ValueError(f"moves needs pairs of integers, got {value!r}")
+        return [(nums[i], nums[i + 1]) for i in range(0, len(nums), 2)]
+    items = [v.strip() for v in value.split(",")]
+    parsed = [int(v) if v.lstrip("-").isdigit() else v for v in items]
+    if key == "objects":
+        return parsed
+    return parsed[0] if len(parsed) == 1 else parsed

@@ -1,0 +1,141 @@
+"""Maze generators and pools of generated mazes.
+
+A maze of odd size n has walls everywhere except the carved "cells" at odd (row, col) and the
+passages between them; the agent starts at (n−2, 1) and the goal is at (1, n−2).
+
+Two generators:
+
+- ``"dfs"`` — randomized depth-first search from the agent's cell, what the paper's code does. It
+  is biased: from that corner a 7×7 maze has only 14 possible outcomes.
+- ``"wilson"`` — Wilson's algorithm, a uniform draw over all spanning trees of the cell grid
+  (192 for a 7×7 maze), for pools of *distinct* mazes.
+
+Pools are pure functions of their arguments and cached, so every env copy in a process shares one.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .grid import FIELD, GOAL, WALL, Layout
+
+GENERATORS = ("dfs", "wilson")
+
+
+def _check_size(size: int) -> None:
+    if not isinstance(size, int) or size < 5 or size % 2 == 0:
+        raise ValueError(f"maze size must be an odd integer >= 5, got {size!r}")
+
+
+def _cell_neighbours(r: int, c: int, n: int) -> list[tuple[int, int]]:
+    return [
+        (r + dr, c + dc)
+        for dr, dc in ((-2, 0), (0, 2), (2, 0), (0, -2))
+        if 0 < r + dr < n - 1 and 0 < c + dc < n - 1
+    ]
+
+
+def _finish(grid: NDArray[np.int8], name: str) -> Layout:
+    n = grid.shape[0]
+    grid[1, n - 2] = GOAL
+    return Layout(grid, np.array([[n - 2, 1]], dtype=np.int64), name)
+
+
+def dfs_maze(size: int, rng: np.random.Generator, name: str = "maze") -> Layout:
+    """One maze carved by randomized depth-first search starting at the agent's cell."""
+    _check_size(size)
+    grid = np.full((size, size), WALL, dtype=np.int8)
+    start = (size - 2, 1)
+    grid[start] = FIELD
+    stack = [start]
+    while stack:
+        r, c = stack[-1]
+        options = [(nr, nc) for nr, nc in _cell_neighbours(r, c, size) if grid[nr, nc] == WALL]
+        if not options:
+            stack.pop()
+            continue
+        nr, nc = options[int(rng.integers(len(options)))]
+        grid[(r + nr) // 2, (c + nc) // 2] = FIELD
+        grid[nr, nc] = FIELD
+        stack.append((nr, nc))
+    return _finish(grid, name)
+
+
+def wilson_maze(size: int, rng: np.random.Generator, name: str = "maze") -> Layout:
+    """One maze drawn uniformly from all spanning trees of the cell grid (Wilson's algorithm)."""
+    _check_size(size)
+    grid = np.full((size, size), WALL, dtype=np.int8)
+    cells = [(r, c) for r in range(1, size - 1, 2) for c in range(1, size - 1, 2)]
+    in_tree = {(size - 2, 1)}
+    grid[size - 2, 1] = FIELD
+    for cell in cells:
+        # Loop-erased random walk from `cell` until it hits the tree; `step[x]` is the last exit.
+        step: dict[tuple[int, int], tuple[int, int]] = {}
+        here = cell
+        while here not in in_tree:
+            options = _cell_neighbours(*here, size)
+            step[here] = options[int(rng.integers(len(options)))]
+            here = step[here]
+        here = cell
+        while here not in in_tree:
+            nxt = step[here]
+            grid[here] = FIELD
+            grid[(here[0] + nxt[0]) // 2, (here[1] + nxt[1]) // 2] = FIELD
+            in_tree.add(here)
+            here = nxt
+    return _finish(grid, name)
+
+
+_MAKERS = {"dfs": dfs_maze, "wilson": wilson_maze}
+
+
+@lru_cache(maxsize=32)
+def maze_pool(
+    size: int,
+    count: int = 100,
+    seed: int = 0,
+    generator: str = "dfs",
+    exclude: Layout | None = None,
+    distinct: bool = False,
+) -> tuple[Layout, ...]:
+    """``count`` mazes drawn with a fixed seed: the same arguments give the same pool.
+
+    Args:
+        size: odd side length, >= 5.
+        count: number of draws kept.
+        seed: seeds the generator's own ``numpy.random.Generator``.
+        generator: ``"dfs"`` (the paper's) or ``"wilson"`` (uniform spanning trees).
+        exclude: a maze never kept (the paper redraws the single reference maze of that size).
+        distinct: redraw duplicates too, so the pool holds ``count`` different mazes.
+
+    Raises:
+        ValueError: bad arguments, or ``distinct`` asks for more mazes than the generator can
+            find in 1000 draws per maze wanted (a 5×5 maze has only 4 spanning trees).
+    """
+    _check_size(size)
+    if generator not in _MAKERS:
+        raise ValueError(f"generator must be one of {GENERATORS}, got {generator!r}")
+    if not isinstance(count, int) or count < 1:
+        raise ValueError(f"pool count must be a positive integer, got {count!r}")
+    make = _MAKERS[generator]
+    rng = np.random.default_rng(seed)
+    pool: list[Layout] = []
+    seen: set[Layout] = set()
+    budget = 1000 * count  # bounded: a pool that cannot be filled fails instead of spinning
+    for _ in range(budget):
+        if len(pool) == count:
+            break
+        maze = make(size, rng, f"maze{size}-{len(pool)}")
+        if maze == exclude or (distinct and maze in seen):
+            continue
+        pool.append(maze)
+        seen.add(maze)
+    if len(pool) < count:
+        raise ValueError(
+            f"could only find {len(pool)} acceptable {size}x{size} mazes with the {generator!r} "
+            f"generator in {budget} draws, {count} requested"
+        )
+    return tuple(pool)

@@ -1,0 +1,186 @@
+"""
+# Holey gridworlds and mazes (PettingZoo)
+
+The paper's safety gridworlds with holes and its mazes, as PettingZoo environments. The Parallel
+form is native (moves are simultaneous); the AEC form is PettingZoo's own conversion of it.
+
+```python
+import crop_marl
+env = crop_marl.parallel_env("HoleyGrid_2a", observation="radius")
+obs, infos = env.reset(seed=0)
+obs, rewards, terminations, truncations, infos = env.step({a: 1 for a in env.agents})
+```
+
+## Arguments
+
+| argument | meaning | default |
+|---|---|---|
+| `env` | a registered name (`crop_marl.names()`) or a layout file path | `"HoleyGrid"` |
+| `observation` | `"full"`, `"radius"`, `"action"`, `"object"`, `"rad"`, a dict with parameters, a list | Full |
+| `n_agents` | agents on the grid (extra ones start on column 1) | the layout's `A` count |
+| `max_steps` | truncation limit | 100 (200 for 15×15 mazes) |
+| `random_start` | every agent starts on a random free cell at each reset | `False` |
+| `render_mode` | `"ansi"` or `"rgb_array"` | `None` |
+
+## Observation
+
+Per agent, the chosen observation of its *full observation*: the grid of cell codes (0 Wall,
+1 Field, 2 the agent itself, 3 Goal, 4 Hole, 5 another agent). Full: `Box(0, 5, (rows, cols), int8)`;
+each CROP has its own space (see `crop_marl.crop`).
+
+## Action
+
+`Discrete(4)`: 0 Up, 1 Right, 2 Down, 3 Left. A move into a wall stays.
+
+## Rewards and termination
+
+−1 every step; +50 on entering a goal and −50 on entering a hole, each ending that agent, which
+leaves the grid. Everyone still on the grid is truncated after `max_steps`. Collisions: agents
+moving into one cell all stay; moving into a staying agent, or swapping, is cancelled.
+Infos per agent: `is_success`, `fell_in_hole`, `TimeLimit.truncated` (and `blocked` with several
+agents). Reset options: `layout_index` (a pool's map) and `starts` (start cells).
+
+## Version history
+
+- v0: first release.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+import numpy as np
+from gymnasium.spaces import Box, Discrete
+from gymnasium.utils import EzPickle, seeding
+from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
+
+from . import render as _render
+from .core import GridCore
+from .crop import ObservationSpec
+from .registry import EnvSpec
+
+RENDER_MODES = ["ansi", "rgb_array"]
+VERSION = 0
+
+
+def env_id_name(name: str) -> str:
+    """``HoleyGridShift2_2a`` → ``holey_grid_shift2_2a_v0`` (PettingZoo's metadata name)."""
+    snake = re.sub(r"(?<=[a-z0-9])(?=[A-Z])", "_", name).lower()
+    return f"{re.sub(r'[^a-z0-9_]', '_', snake)}_v{VERSION}"
+
+
+class GridParallelEnv(ParallelEnv, EzPickle):
+    """A holey gridworld or maze with one or more agents; see the module docstring."""
+
+    metadata = {
+        "name": "crop_marl_grid_v0",
+        "render_modes": RENDER_MODES,
+        "render_fps": 4,
+        "is_parallelizable": True,
+    }
+
+    def __init__(
+        self,
+        env: str | EnvSpec = "HoleyGrid",
+        observation: ObservationSpec = None,
+        n_agents: int | None = None,
+        max_steps: int | None = None,
+        random_start: bool = False,
+        render_mode: str | None = None,
+    ):
+        EzPickle.__init__(self, env, observation, n_agents, max_steps, random_start, render_mode)
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ValueError(f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}")
+        self.core = core = GridCore(env, observation, n_agents, max_steps, random_start)
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "name": env_id_name(core.spec.name)}
+        self.possible_agents = [f"agent_{i}" for i in range(core.n_agents)]
+        self.agents: list[str] = []
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        self._obs_space = core.observation_space
+        self._act_space = Discrete(4)
+        self._np_random: np.random.Generator | None = None
+
+    @property
+    def spec(self) -> EnvSpec:
+        return self.core.spec
+
+    def observation_space(self, agent: str) -> Box:
+        return self._obs_space
+
+    def action_space(self, agent: str) -> Discrete:
+        return self._act_space
+
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
+        if seed is not None or self._np_random is None:
+            self._np_random, _ = seeding.np_random(seed)
+        self.core.reset(self._np_random, options)
+        self.agents = self.possible_agents[:]
+        observe, rng = self.core.observe, self._np_random
+        obs = {a: observe(i, rng) for i, a in enumerate(self.agents)}
+        return obs, {a: {} for a in self.agents}
+
+    def step(self, actions: dict[str, Any]):
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode: call reset() first")
+        core, world, index = self.core, self.core.world, self._index
+        acting = self.agents
+        joint = [0] * core.n_agents
+        for agent in acting:
+            if agent not in actions:
+                raise ValueError(f"no action for {agent}; step() needs one for each of {acting}")
+            a = actions[agent]
+            if not (isinstance(a, (int, np.integer)) and 0 <= a < 4):
+                raise ValueError(f"action for {agent} must be an integer in 0..3, got {a!r}")
+            joint[index[agent]] = int(a)
+        rewards, terms, truncated = world.step(joint)
+        rng = self._np_random
+        obs, rew, term, trunc, infos = {}, {}, {}, {}, {}
+        for agent in acting:
+            i = index[agent]
+            obs[agent] = core.observe(i, rng)
+            rew[agent] = rewards[i]
+            term[agent] = terms[i]
+            trunc[agent] = truncated and not terms[i]
+            infos[agent] = core.info(i, terms[i], trunc[agent])
+        self.agents = [a for a in acting if not (term[a] or trunc[a])]
+        return obs, rew, term, trunc, infos
+
+    def render(self) -> str | np.ndarray | None:
+        if self.render_mode is None:
+            return None
+        if self.render_mode == "ansi":
+            return _render.ansi(self.core.world)
+        return _render.rgb_array(self.core.world)
+
+    def close(self) -> None:
+        pass
+
+    def __repr__(self) -> str:
+        return (
+            f"GridParallelEnv({self.core.spec.name!r}, observation={self.core.observation.describe()!r}, "
+            f"n_agents={self.core.n_agents})"
+        )
+
+
+def parallel_env(env: str | EnvSpec = "HoleyGrid", **options: Any) -> GridParallelEnv:
+    """The Parallel environment ``env`` (a registered name or a layout file path).
+
+    Options: ``observation``, ``n_agents``, ``max_steps``, ``random_start``, ``render_mode``.
+    """
+    return GridParallelEnv(env, **options)
+
+
+def raw_env(env: str | EnvSpec = "HoleyGrid", **options: Any):
+    """The AEC environment without the order-enforcing wrapper (PettingZoo's conversion)."""
+    return parallel_to_aec_wrapper(parallel_env(env, **options))
+
+
+def env(env: str | EnvSpec = "HoleyGrid", **options: Any):
+    """The AEC environment: PettingZoo's conversion of :func:`parallel_env`, order enforced."""
+    return OrderEnforcingWrapper(raw_env(env, **options))
