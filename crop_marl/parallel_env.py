@@ -99,7 +99,7 @@ class GridParallelEnv(ParallelEnv, EzPickle):
         self.metadata = {**self.metadata, "name": env_id_name(core.spec.name)}
         self.possible_agents = [f"agent_{i}" for i in range(core.n_agents)]
         self.agents: list[str] = []
-        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        self.agent_index = {a: i for i, a in enumerate(self.possible_agents)}
         self._obs_space = core.observation_space
         self._act_space = Discrete(4)
         self._np_random: np.random.Generator | None = None
@@ -128,7 +128,7 @@ class GridParallelEnv(ParallelEnv, EzPickle):
     def step(self, actions: dict[str, Any]):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode: call reset() first")
-        core, world, index = self.core, self.core.world, self._index
+        core, world, index = self.core, self.core.world, self.agent_index
         acting = self.agents
         joint = [0] * core.n_agents
         for agent in acting:

@@ -1,0 +1,469 @@
+"""One training run with the paper's protocol: config → vector env → PPO/A2C → run directory.
+
+A run directory holds::
+
+    config.json    everything needed to rerun it (package versions and seed included)
+    metrics.csv    one row per evaluation: steps, wall time, every return
+    tb/            TensorBoard events (SB3's logger plus the evaluation returns)
+    model.zip      the final model
+    summary.json   final figures (returns, steps to threshold, time spent evaluating)
+    done           written last: a directory without it is unfinished and is redone
+
+Evaluation (:class:`ProtocolEval`) runs at the start, every ``eval_every`` steps and at the end,
+without training: the Validation Return on the training env and the Evaluation Return on each of
+its evaluating envs, with each env's protocol (holey grids: one greedy episode; mazes: the mean of
+100 sampled ones) unless the config overrides it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import platform
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from .augment import Rad
+from .crop import Composed, ObservationType, make_observation
+from .evaluate import EvalResult, run_episodes, sb3_policy
+from .parallel_env import GridParallelEnv
+from .registry import get_spec
+from .vec import make_vec_env
+
+ALGOS = ("ppo", "a2c")
+EVAL_SEED = 1_000_003
+"""Evaluation episodes of a run with seed s reset with seeds EVAL_SEED·(s+1) + e."""
+
+
+@dataclass
+class EvalTarget:
+    """An env a run is evaluated on: a registered name or layout path, optionally altered."""
+
+    env: str
+    n_agents: int | None = None
+    random_start: bool | None = None
+
+    @property
+    def label(self) -> str:
+        label = self.env
+        if self.n_agents is not None:
+            label += f"@{self.n_agents}a"
+        if self.random_start is not None:
+            label += "@random" if self.random_start else "@fixed"
+        return label
+
+    @classmethod
+    def parse(cls, value: str | dict[str, Any] | EvalTarget) -> EvalTarget:
+        """``"Maze11"``, ``"HoleyGrid:n_agents=4"``, ``"HoleyGrid:random_start=1"`` or a dict."""
+        if isinstance(value, EvalTarget):
+            return value
+        if isinstance(value, dict):
+            unknown = set(value) - {"env", "n_agents", "random_start"}
+            if unknown or "env" not in value:
+                raise ValueError(
+                    f"eval env {value!r}: needs 'env' and may have n_agents, random_start"
+                )
+            return cls(**value)
+        name, _, rest = str(value).partition(":")
+        kwargs: dict[str, Any] = {}
+        for item in filter(None, rest.split(",")):
+            key, _, v = item.partition("=")
+            if key == "n_agents" and v.isdigit():
+                kwargs[key] = int(v)
+            elif key == "random_start" and v in ("0", "1", "true", "false"):
+                kwargs[key] = v in ("1", "true")
+            else:
+                raise ValueError(
+                    f"eval env {value!r}: options are n_agents=N and random_start=0|1, got {item!r}"
+                )
+        return cls(name, **kwargs)
+
+
+@dataclass
+class RunConfig:
+    """Everything one run depends on; saved as config.json.
+
+    Attributes:
+        env: training env (registered name or layout file).
+        observation: observation spec (name, dict, or list), see :func:`make_observation`.
+        algo: "ppo" or "a2c", SB3 defaults unless ``hyperparams`` overrides them.
+        seed: seeds env resets, RAD draws, SB3, numpy and torch.
+        steps: training budget in SB3 timesteps (transitions, summed over env copies and agents).
+        stop: stop once the Validation Return reaches this (None: train the whole budget).
+        n_envs: env copies (the paper: 4).
+        n_agents, random_start, max_steps: env options of the training env.
+        eval_envs: evaluating envs; None takes the registry's ``evaluate_on``.
+        eval_every: steps between evaluations (the paper: 8192).
+        eval_episodes, eval_deterministic: override every env's protocol when set.
+        rad_eval_augment: evaluate RAD runs on augmented observations (the paper's code does).
+        hyperparams: keyword overrides for the SB3 algorithm.
+        threads: torch threads (1 is fastest for these small networks).
+    """
+
+    env: str = "HoleyGrid"
+    observation: Any = "full"
+    algo: str = "ppo"
+    seed: int = 0
+    steps: int = 1_000_000
+    stop: float | None = None
+    n_envs: int = 4
+    n_agents: int | None = None
+    random_start: bool = False
+    max_steps: int | None = None
+    eval_envs: list[Any] | None = None
+    eval_every: int = 8192
+    eval_episodes: int | None = None
+    eval_deterministic: bool | None = None
+    rad_eval_augment: bool = True
+    hyperparams: dict[str, Any] = field(default_factory=dict)
+    threads: int = 1
+
+    def validate(self) -> None:
+        """Raises ValueError naming the first bad field."""
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
+        for name in ("steps", "n_envs", "eval_every", "threads"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.eval_episodes is not None and self.eval_episodes < 1:
+            raise ValueError(f"eval_episodes must be >= 1, got {self.eval_episodes!r}")
+        make_observation(self.observation)
+        get_spec(self.env)
+        for target in self.targets():
+            get_spec(target.env)
+
+    def targets(self) -> list[EvalTarget]:
+        names = get_spec(self.env).evaluate_on if self.eval_envs is None else self.eval_envs
+        return [EvalTarget.parse(t) for t in names]
+
+    @property
+    def method(self) -> str:
+        """Short method label for run names and plots: e.g. ``radius-ppo``."""
+        obs = make_observation(self.observation)
+        return f"{_obs_label(obs)}-{self.algo}"
+
+    @property
+    def run_name(self) -> str:
+        """``env__method__seed`` (cleanrl's convention)."""
+        return f"{Path(self.env).stem}__{self.method}__s{self.seed}"
+
+    def env_options(self) -> dict[str, Any]:
+        return {
+            "env": self.env,
+            "observation": self.observation,
+            "n_agents": self.n_agents,
+            "max_steps": self.max_steps,
+            "random_start": self.random_start,
+        }
+
+    def eval_observation(self) -> Any:
+        """The observation for evaluation envs: the training one, RAD optionally un-augmented."""
+        obs = make_observation(self.observation)
+        if self.rad_eval_augment:
+            return obs
+        return _without_augmentation(obs)
+
+    def target_options(self, target: EvalTarget) -> dict[str, Any]:
+        options = {**self.env_options(), "env": target.env, "observation": self.eval_observation()}
+        options["max_steps"] = None  # each env's own limit
+        if target.n_agents is not None:
+            options["n_agents"] = target.n_agents
+        elif target.env != self.env:
+            options["n_agents"] = None
+        if target.random_start is not None:
+            options["random_start"] = target.random_start
+        return options
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> RunConfig:
+        known = {f for f in cls.__dataclass_fields__}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown run config keys {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**data)
+
+
+def _obs_label(obs: ObservationType) -> str:
+    if isinstance(obs, Composed):
+        return "+".join(_obs_label(p) for p in obs.parts)
+    return obs.name
+
+
+def _without_augmentation(obs: ObservationType) -> ObservationType:
+    if isinstance(obs, Rad):
+        return Rad(obs.crop, obs.cutout, augment=False)
+    if isinstance(obs, Composed):
+        return Composed(tuple(_without_augmentation(p) for p in obs.parts))
+    return obs
+
+
+def versions() -> dict[str, str]:
+    pkgs = ["crop-marl", "numpy", "torch", "stable-baselines3", "supersuit", "pettingzoo", "gymnasium"]
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for pkg in pkgs:
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file, so no reader sees half of it."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def is_finished(run_dir: str | Path) -> bool:
+    return (Path(run_dir) / "done").is_file()
+
+
+@dataclass
+class _Target:
+    label: str
+    options: dict[str, Any]
+    episodes: int
+    deterministic: bool
+    seed: int
+
+
+def _check_space(model_space: Any, env_space: Any, label: str) -> str | None:
+    """None when a policy for ``model_space`` can act on ``env_space``, else the reason."""
+    if model_space.shape != env_space.shape:
+        return f"{label}: observation shape {env_space.shape} != the policy's {model_space.shape}"
+    if not (np.array_equal(model_space.low, env_space.low) and np.array_equal(model_space.high, env_space.high)):
+        return f"{label}: observation bounds differ from the policy's"
+    return None
+
+
+class ProtocolEval(BaseCallback):
+    """Evaluates at the start, every ``eval_every`` steps and at the end; writes metrics.csv.
+
+    Stops training once the Validation Return reaches ``stop`` (when set).
+    """
+
+    def __init__(self, config: RunConfig, run_dir: Path, model_space: Any, verbose: int = 0):
+        super().__init__(verbose)
+        self.config, self.run_dir = config, run_dir
+        seed = EVAL_SEED * (config.seed + 1)
+        self.targets: list[_Target] = [self._target("validation", config.env_options(), seed)]
+        self.skipped: dict[str, str] = {}
+        for target in config.targets():
+            options = config.target_options(target)
+            space = GridParallelEnv(**options).core.observation_space
+            reason = _check_space(model_space, space, target.label)
+            if reason:
+                self.skipped[target.label] = reason
+            else:
+                self.targets.append(self._target(target.label, options, seed))
+        self.next_eval = 0
+        self.last_eval_step = -1
+        self.rows: list[dict[str, float]] = []
+        self.eval_seconds = 0.0
+        self.start_time = time.perf_counter()
+        self.stopped_early = False
+        self._csv: Any = None
+
+    def _target(self, label: str, options: dict[str, Any], seed: int) -> _Target:
+        protocol = get_spec(options["env"]).protocol
+        episodes = self.config.eval_episodes or protocol.episodes
+        det = self.config.eval_deterministic
+        deterministic = protocol.deterministic if det is None else det
+        return _Target(label, options, episodes, deterministic, seed)
+
+    def evaluate_all(self) -> dict[str, float]:
+        t0 = time.perf_counter()
+        policy = sb3_policy(self.model)
+        row: dict[str, float] = {"steps": float(self.num_timesteps)}
+        for target in self.targets:
+            result: EvalResult = run_episodes(
+                policy, target.options, target.episodes, target.deterministic, target.seed
+            )
+            for key, value in result.summary().items():
+                row[f"{target.label}/{key}"] = value
+        took = time.perf_counter() - t0
+        self.eval_seconds += took
+        row["wall_time"] = time.perf_counter() - self.start_time
+        row["eval_seconds"] = took
+        self._write(row)
+        for key, value in row.items():
+            if "/" in key:
+                self.logger.record(f"eval/{key}", value)
+        self.logger.dump(self.num_timesteps)
+        self.rows.append(row)
+        self.last_eval_step = self.num_timesteps
+        return row
+
+    def _write(self, row: dict[str, float]) -> None:
+        if self._csv is None:
+            self._file = (self.run_dir / "metrics.csv").open("w", newline="", encoding="utf-8")
+            self._csv = csv.DictWriter(self._file, fieldnames=list(row))
+            self._csv.writeheader()
+        self._csv.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+        self._file.flush()
+
+    def _on_training_start(self) -> None:
+        self.start_time = time.perf_counter()
+        self.evaluate_all()
+        self.next_eval = self.config.eval_every
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps < self.next_eval:
+            return True
+        while self.next_eval <= self.num_timesteps:
+            self.next_eval += self.config.eval_every
+        row = self.evaluate_all()
+        if self.config.stop is not None and row["validation/return"] >= self.config.stop:
+            self.stopped_early = True
+            return False
+        return True
+
+    def _on_training_end(self) -> None:
+        if self.last_eval_step != self.num_timesteps:
+            self.evaluate_all()
+        if self._csv is not None:
+            self._file.close()
+
+
+def steps_to_threshold(rows: list[dict[str, float]], key: str, threshold: float) -> float:
+    """First evaluation step at which ``key`` reached ``threshold`` (NaN if never)."""
+    for row in rows:
+        if row.get(key, -math.inf) >= threshold:
+            return row["steps"]
+    return math.nan
+
+
+def train(config: RunConfig, run_dir: str | Path, progress_bar: bool = False, force: bool = False) -> dict[str, Any]:
+    """Train one run into ``run_dir`` and return its summary.
+
+    A finished ``run_dir`` (with ``done``) is left alone and its summary returned, unless
+    ``force``; an unfinished one is cleared and run from scratch.
+
+    Raises:
+        ValueError: a bad config (naming the field).
+    """
+    import torch
+    from stable_baselines3 import A2C, PPO
+    from stable_baselines3.common.logger import configure
+
+    config.validate()
+    run_dir = Path(run_dir)
+    if is_finished(run_dir) and not force:
+        return json.loads((run_dir / "summary.json").read_text())
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True)
+    obs_type = GridParallelEnv(**config.env_options()).core.observation
+    write_atomic(
+        run_dir / "config.json",
+        json.dumps(
+            {
+                "config": config.to_json(),
+                "run_name": config.run_name,
+                "method": config.method,
+                "observation": obs_type.describe(),
+                "versions": versions(),
+            },
+            indent=2,
+            default=str,
+        ),
+    )
+    torch.set_num_threads(config.threads)
+    venv = make_vec_env(config.env_options(), config.n_envs, config.seed)
+    algo = {"ppo": PPO, "a2c": A2C}[config.algo]
+    model = algo("MlpPolicy", venv, seed=config.seed, device="cpu", verbose=0, **config.hyperparams)
+    model.set_logger(configure(str(run_dir / "tb"), ["tensorboard"]))
+    callback = ProtocolEval(config, run_dir, model.observation_space)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=config.steps, callback=callback, progress_bar=progress_bar)
+    wall = time.perf_counter() - t0
+    tmp_model = run_dir / ".model.tmp.zip"
+    model.save(tmp_model)
+    os.replace(tmp_model, run_dir / "model.zip")
+    final = callback.rows[-1]
+    spec = get_spec(config.env)
+    summary = {
+        "run_name": config.run_name,
+        "method": config.method,
+        "env": config.env,
+        "seed": config.seed,
+        "steps": int(model.num_timesteps),
+        "wall_seconds": wall,
+        "eval_seconds": callback.eval_seconds,
+        "eval_share": callback.eval_seconds / wall if wall > 0 else 0.0,
+        "train_steps_per_second": model.num_timesteps / max(wall - callback.eval_seconds, 1e-9),
+        "stopped_early": callback.stopped_early,
+        "threshold": spec.threshold,
+        "steps_to_threshold": steps_to_threshold(callback.rows, "validation/return", spec.threshold),
+        "final": {k: v for k, v in final.items() if "/" in k},
+        "skipped_eval_envs": callback.skipped,
+    }
+    write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2))
+    venv.close()
+    write_atomic(run_dir / "done", time.strftime("%Y-%m-%dT%H:%M:%S\n"))
+    return summary
+
+
+def load_run(run_dir: str | Path) -> tuple[RunConfig, Any]:
+    """The config and final model of a finished run.
+
+    Raises:
+        FileNotFoundError: not a finished run directory.
+    """
+    from stable_baselines3 import A2C, PPO
+
+    run_dir = Path(run_dir)
+    if not is_finished(run_dir):
+        raise FileNotFoundError(f"{run_dir} is not a finished run (no 'done' marker)")
+    data = json.loads((run_dir / "config.json").read_text())
+    config = RunConfig.from_json(data["config"])
+    model = {"ppo": PPO, "a2c": A2C}[config.algo].load(run_dir / "model.zip", device="cpu")
+    return config, model
+
+
+def evaluate_run(
+    run_dir: str | Path,
+    target: str | EvalTarget,
+    episodes: int | None = None,
+    deterministic: bool | None = None,
+    seed: int = 0,
+) -> EvalResult:
+    """Evaluate a finished run's final policy on any env.
+
+    Raises:
+        ValueError: the env's observation space does not match the policy's (e.g. Full
+            Observation on another grid size), said in so many words.
+    """
+    config, model = load_run(run_dir)
+    target = EvalTarget.parse(target)
+    options = config.target_options(target)
+    space = GridParallelEnv(**options).core.observation_space
+    reason = _check_space(model.observation_space, space, target.label)
+    if reason:
+        raise ValueError(
+            f"cannot evaluate {Path(run_dir).name} on {target.label}: {reason} "
+            f"(the run observes {config.method}; only size-independent observations transfer "
+            "across grid sizes)"
+        )
+    protocol = get_spec(target.env).protocol
+    return run_episodes(
+        sb3_policy(model),
+        options,
+        episodes or protocol.episodes,
+        protocol.deterministic if deterministic is None else deterministic,
+        seed,
+    )

@@ -1,0 +1,164 @@
+"""Vector envs for stable-baselines3 through supersuit, with thin fixes for its known faults.
+
+The stack, one function for training and evaluation alike (:func:`make_vec_env`)::
+
+    GridParallelEnv ─ KeepEndedAgents ─ pettingzoo_env_to_vec_env_v1 ─ concat_vec_envs_v1
+        ─ SeededSB3VecEnv ─ TeamMonitor
+
+Every agent of every copy is one slot of the vector env and all slots share one policy
+(parameter sharing). Each class below exists because supersuit 3.11.0 (with SB3 2.9 and
+PettingZoo 1.27) gets something wrong; each has a test that fails without it (tests/test_vec.py):
+
+- :class:`KeepEndedAgents` replaces ``black_death_v3``, which tests ``terminations & truncations``
+  where it means OR: it adds an all-zero step to every episode and never marks the real last one.
+- :class:`SeededSB3VecEnv` replaces supersuit's SB3 wrapper, whose ``seed()`` calls a method the
+  concatenated env lacks (so ``PPO(seed=0)`` crashes), which lets copies cloned from one env share
+  one random state, and which folds truncation into ``dones`` without ``TimeLimit.truncated``
+  (so PPO never bootstraps at the step limit).
+- :class:`TeamMonitor` replaces VecMonitor, which counts one episode per agent slot.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import supersuit
+from pettingzoo import ParallelEnv
+from pettingzoo.utils.wrappers import BaseParallelWrapper
+from stable_baselines3.common.vec_env import VecMonitor
+from supersuit.vector.sb3_vector_wrapper import SB3VecEnvWrapper
+
+from .parallel_env import GridParallelEnv
+
+
+class KeepEndedAgents(BaseParallelWrapper):
+    """Keeps every agent in the dicts until the whole episode ends (a correct black death).
+
+    An agent that has ended reports, at every later step, a zero observation, reward 0 and
+    ``terminated=True`` — so its real last step is the one marked done, no value is bootstrapped
+    through the zeros, and the vector env keeps its width. The episode ends when every agent has.
+    """
+
+    def __init__(self, env: ParallelEnv):
+        super().__init__(env)
+        self._zeros = {a: np.zeros_like(env.observation_space(a).low) for a in env.possible_agents}
+
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, infos = self.env.reset(seed=seed, options=options)
+        self.agents = self.env.possible_agents[:]
+        return obs, infos
+
+    def step(self, actions: dict[str, Any]):
+        live = self.env.agents
+        obs, rew, term, trunc, infos = self.env.step({a: actions[a] for a in live})
+        for agent in self.possible_agents:
+            if agent not in obs:
+                obs[agent] = self._zeros[agent]
+                rew[agent], term[agent], trunc[agent], infos[agent] = 0.0, True, False, {}
+        self.agents = self.possible_agents[:] if self.env.agents else []
+        return obs, rew, term, trunc, infos
+
+
+class SeededSB3VecEnv(SB3VecEnvWrapper):
+    """supersuit's SB3 adapter with working seeding and truncation.
+
+    - ``seed(s)`` is remembered and applied at the next reset, copy i getting ``s + i``. Without a
+      seed the first reset still gives each copy its own seed (drawn from OS entropy), because
+      copies cloned from one env would otherwise share its random state.
+    - Every step sets ``info["TimeLimit.truncated"]`` for slots cut by the step limit (and not
+      terminated), so SB3 bootstraps from ``info["terminal_observation"]``.
+    """
+
+    def __init__(self, venv: Any):
+        super().__init__(venv)
+        self._next_seed: int | None = None
+        self._seeded_once = False
+
+    def seed(self, seed: int | None = None) -> list[int | None]:
+        if seed is None:
+            seed = int(np.random.SeedSequence().generate_state(1)[0] >> 1)
+        self._next_seed = int(seed)
+        return [self._next_seed + i for i in range(self.num_envs)]
+
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
+        if seed is not None:
+            self.seed(seed)
+        elif not self._seeded_once and self._next_seed is None:
+            self.seed(None)
+        observations, self.reset_infos = self.venv.reset(seed=self._next_seed, options=options)
+        self._next_seed, self._seeded_once = None, True
+        return observations
+
+    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+        # The gymnasium vector env below has no get_attr; SB3 asks for render_mode at start-up.
+        if attr_name == "render_mode":
+            return [self.render_mode] * self.num_envs
+        return super().get_attr(attr_name, indices)
+
+    def step_wait(self):
+        observations, rewards, terminations, truncations, infos = self.venv.step_wait()
+        dones = np.logical_or(terminations, truncations)
+        for i, info in enumerate(infos):
+            info["TimeLimit.truncated"] = bool(truncations[i] and not terminations[i])
+        return observations, rewards, dones, infos
+
+
+class TeamMonitor(VecMonitor):
+    """VecMonitor that counts env episodes, not agent slots.
+
+    Slots come in groups of ``agents_per_env`` (one group per env copy). A group's episode ends
+    when all its slots are done at once (with :class:`KeepEndedAgents`, exactly when the env's
+    episode ends); its ``info["episode"]`` (on the group's first slot) then holds the mean return
+    over the agents ``r``, the length in env steps ``l``, and the time ``t``.
+    """
+
+    def __init__(self, venv: Any, agents_per_env: int):
+        super().__init__(venv)
+        if venv.num_envs % agents_per_env:
+            raise ValueError(f"{venv.num_envs} slots do not split into groups of {agents_per_env}")
+        self.agents_per_env = agents_per_env
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        self.episode_returns += rewards
+        self.episode_lengths += 1
+        n = self.agents_per_env
+        new_infos = list(infos)
+        for start in range(0, self.num_envs, n):
+            group = slice(start, start + n)
+            if not dones[group].all():
+                continue
+            info = dict(infos[start])
+            info["episode"] = {
+                "r": float(np.mean(self.episode_returns[group])),
+                "l": int(self.episode_lengths[start]),
+                "t": round(time.time() - self.t_start, 6),
+            }
+            new_infos[start] = info
+            self.episode_count += 1
+            self.episode_returns[group] = 0
+            self.episode_lengths[group] = 0
+        return obs, rewards, dones, new_infos
+
+
+def make_vec_env(
+    env_options: dict[str, Any], n_envs: int = 4, seed: int | None = None
+) -> TeamMonitor:
+    """The SB3 vector env of ``n_envs`` copies of ``GridParallelEnv(**env_options)``.
+
+    Args:
+        env_options: keyword arguments of :class:`~crop_marl.parallel_env.GridParallelEnv`.
+        n_envs: env copies; the vector env has ``n_envs · n_agents`` slots.
+        seed: copy i is reset with ``seed + i`` at the first reset (SB3's ``seed()`` overrides).
+    """
+    if not isinstance(n_envs, int) or n_envs < 1:
+        raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
+    par = GridParallelEnv(**env_options)
+    venv = supersuit.pettingzoo_env_to_vec_env_v1(KeepEndedAgents(par))
+    venv = supersuit.concat_vec_envs_v1(venv, n_envs, num_cpus=0, base_class="gymnasium")
+    sb3 = SeededSB3VecEnv(venv)
+    if seed is not None:
+        sb3.seed(seed)
+    return TeamMonitor(sb3, agents_per_env=par.core.n_agents)
