@@ -45,8 +45,9 @@ def ansi(world: GridWorld) -> str:
 
 def _tiles(grid: NDArray[np.int8], tile: int) -> NDArray[np.uint8]:
     img = _PALETTE[grid].repeat(tile, axis=0).repeat(tile, axis=1)
-    img[::tile, :] = img[::tile, :] * 0.85  # faint grid lines
-    img[:, ::tile] = img[:, ::tile] * 0.85
+    if tile >= 4:  # faint grid lines
+        img[::tile, :] = img[::tile, :] * 0.85
+        img[:, ::tile] = img[:, ::tile] * 0.85
     return img
 
 

@@ -1,0 +1,270 @@
+"""The ``crop-marl`` command line: envs, render, train, evaluate, demo, sweep, report, bench."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from .crop import parse_observation_arg, valid_observations
+
+
+def _observation(text: str) -> Any:
+    try:
+        spec = parse_observation_arg(text)
+        from .crop import make_observation
+
+        make_observation(spec)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return spec
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(float(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+OBS_HELP = (
+    "observation: full, radius, action, object, rad, with parameters after ':' "
+    "(radius:rho=3, object:eta=2;objects=wall,goal) and '+' to compose (radius+object)"
+)
+
+
+def cmd_envs(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from .registry import get_spec, names
+
+    table = Table(title="crop_marl environments")
+    for col in ("name", "paper", "agents", "size", "layouts", "max steps", "optimal", "evaluated on"):
+        table.add_column(col)
+    for name in names():
+        spec = get_spec(name)
+        distinct = len(set(spec.layouts))
+        layouts = f"{len(spec.layouts)} ({distinct} distinct)" if spec.is_pool else "1"
+        rows, cols = spec.layouts[0].shape
+        table.add_row(
+            name, spec.paper, str(spec.n_agents), f"{rows}x{cols}", layouts, str(spec.max_steps),
+            f"{spec.optimal_return:g}", ", ".join(spec.evaluate_on),
+        )
+    Console().print(table)
+    return 0
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .parallel_env import GridParallelEnv
+    from .render import coverage_rgb, layout_rgb, mosaic, rgb_array, save_png
+
+    env = GridParallelEnv(
+        args.env, observation=args.observation, n_agents=args.n_agents, random_start=args.random_start
+    )
+    core = env.core
+    if core.spec.is_pool and args.observation is None:
+        count = min(args.count, len(core.layouts))
+        image = mosaic([layout_rgb(layout) for layout in core.layouts[:count]], columns=5)
+    else:
+        env.reset(seed=args.seed)
+        image = rgb_array(core.world) if args.observation is None else coverage_rgb(core.world, core.observation)
+    path = save_png(np.ascontiguousarray(image), args.out)
+    print(f"wrote {path} ({core.spec.name}" + (f", {core.observation.describe()})" if args.observation else ")"))
+    if args.ansi:
+        from .render import ansi
+
+        print(ansi(core.world))
+    return 0
+
+
+def _config_from_args(args: argparse.Namespace):
+    from .registry import get_spec
+    from .train import RunConfig
+
+    stop = None
+    if args.stop is not None:
+        stop = get_spec(args.env).threshold if args.stop == "env" else float(args.stop)
+    hyper = json.loads(args.hyperparams) if args.hyperparams else {}
+    return RunConfig(
+        env=args.env,
+        observation=args.observation or "full",
+        algo=args.algo,
+        seed=args.seed,
+        steps=args.steps,
+        stop=stop,
+        n_envs=args.n_envs,
+        n_agents=args.n_agents,
+        random_start=args.random_start,
+        eval_envs=args.eval_env,
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+        hyperparams=hyper,
+    )
+
+
+def print_summary(summary: dict[str, Any], run_dir: Path) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{summary['run_name']}  ({run_dir})")
+    table.add_column("env")
+    table.add_column("return", justify="right")
+    table.add_column("success", justify="right")
+    final = summary["final"]
+    labels = sorted({k.split("/")[0] for k in final}, key=lambda s: (s != "validation", s))
+    for label in labels:
+        table.add_row(label, f"{final[f'{label}/return']:.1f}", f"{final[f'{label}/success']:.0%}")
+    console = Console()
+    console.print(table)
+    console.print(
+        f"steps {summary['steps']:,}  wall {summary['wall_seconds']:.1f}s  "
+        f"train {summary['train_steps_per_second']:.0f} steps/s  "
+        f"evaluation {summary['eval_share']:.1%} of wall time  "
+        f"steps to {summary['threshold']:g}: {summary['steps_to_threshold']}"
+    )
+    for label, reason in summary.get("skipped_eval_envs", {}).items():
+        console.print(f"[yellow]not evaluated on {label}[/]: {reason}")
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .train import train
+
+    config = _config_from_args(args)
+    config.validate()
+    run_dir = Path(args.out) / config.run_name if args.out_is_parent else Path(args.out)
+    summary = train(config, run_dir, progress_bar=not args.no_progress, force=args.force)
+    print_summary(summary, run_dir)
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from .train import evaluate_run
+
+    table = Table(title=f"evaluation of {args.run_dir}")
+    for col in ("env", "episodes", "return", "per agent", "success", "holes", "collisions"):
+        table.add_column(col)
+    det = None if args.deterministic is None else args.deterministic == "greedy"
+    for target in args.env:
+        result = evaluate_run(args.run_dir, target, args.episodes, det, args.seed)
+        per_agent = " ".join(f"{r:.1f}" for r in result.agent_returns)
+        table.add_row(
+            target, str(len(result.lengths)), f"{result.mean_return:.2f}", per_agent,
+            f"{result.success_rate:.0%}", f"{result.hole_rate:.0%}", f"{result.collisions_per_episode:.2f}",
+        )
+    Console().print(table)
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .demo import run_demo
+
+    run_demo(Path(args.out), seed=args.seed, steps=args.steps)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="crop-marl",
+        description="CROP (Compact Reshaped Observation Processing) on holey gridworlds and mazes.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("envs", help="list the registered environments")
+    p.set_defaults(func=cmd_envs)
+
+    p = sub.add_parser("render", help="draw an environment (a pool: some of its mazes) to PNG")
+    p.add_argument("env", help="registered name or layout file")
+    p.add_argument("--out", required=True, help="PNG file to write")
+    p.add_argument("--observation", type=_observation, default=None,
+                   help=OBS_HELP + "; highlights what each agent observes")
+    p.add_argument("--n-agents", type=_positive, default=None)
+    p.add_argument("--random-start", action="store_true")
+    p.add_argument("--count", type=_positive, default=10, help="mazes shown for a pool")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ansi", action="store_true", help="also print the map as text")
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("train", help="train one run with the paper's protocol")
+    p.add_argument("--env", default="HoleyGrid", help="training env (name or layout file)")
+    p.add_argument("--observation", type=_observation, default=None, help=OBS_HELP)
+    p.add_argument("--algo", choices=["ppo", "a2c"], default="ppo")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=_positive, default=1_000_000, help="step budget (default 1M)")
+    p.add_argument("--stop", nargs="?", const="env", default=None,
+                   help="stop once Validation Return reaches this (no value: the env's threshold)")
+    p.add_argument("--n-envs", type=_positive, default=4)
+    p.add_argument("--n-agents", type=_positive, default=None)
+    p.add_argument("--random-start", action="store_true")
+    p.add_argument("--eval-env", action="append", default=None,
+                   help="evaluating env, repeatable (default: the registry's); e.g. Maze11, HoleyGrid:n_agents=4")
+    p.add_argument("--eval-every", type=_positive, default=8192)
+    p.add_argument("--eval-episodes", type=_positive, default=None)
+    p.add_argument("--hyperparams", default=None, help='JSON overrides, e.g. \'{"learning_rate": 1e-3}\'')
+    p.add_argument("--out", default="runs", help="folder for the run directory (default runs/)")
+    p.add_argument("--exact-out", dest="out_is_parent", action="store_false",
+                   help="use --out itself as the run directory")
+    p.add_argument("--force", action="store_true", help="redo a finished run")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_train, out_is_parent=True)
+
+    p = sub.add_parser("evaluate", help="evaluate a finished run on any envs")
+    p.add_argument("run_dir")
+    p.add_argument("--env", action="append", required=True,
+                   help="env to evaluate on, repeatable: a name, a layout file, Name:n_agents=4")
+    p.add_argument("--episodes", type=_positive, default=None, help="default: the env's protocol")
+    p.add_argument("--actions", dest="deterministic", choices=["greedy", "sampled"], default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("demo", help="the paper's headline result in a few minutes")
+    p.add_argument("--out", default="demo", help="folder for runs and pictures (default demo/)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=_positive, default=200_000, help="budget per run")
+    p.set_defaults(func=cmd_demo)
+
+    _add_later_commands(sub)
+    return parser
+
+
+def _add_later_commands(sub: Any) -> None:
+    """sweep, report and bench live in their own modules; they register here if present."""
+    for module in ("sweep", "report", "bench"):
+        try:
+            mod = __import__(f"crop_marl.{module}", fromlist=["add_parser"])
+        except ModuleNotFoundError as err:
+            if err.name != f"crop_marl.{module}":
+                raise
+            continue
+        mod.add_parser(sub)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"crop-marl {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"crop-marl {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+__all__ = ["main", "build_parser", "valid_observations"]
