@@ -1,0 +1,687 @@
+"""The PettingZoo and Gymnasium views: third-party API checkers, the rules of DESIGN.md seen through
+the envs, determinism, pickling, pools, the registry, bad input and rendering."""
+
+from __future__ import annotations
+
+import copy
+import functools
+import pickle
+import warnings
+
+import gymnasium
+import numpy as np
+import pytest
+from conftest import OPTIMAL_RETURNS, bfs_actions, spec_from_text
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test, render_test, seed_test
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import crop_marl
+from crop_marl import render
+from crop_marl.crop import Action, Object, Radius
+from crop_marl.grid import AGENT, FIELD
+from crop_marl.registry import get_spec
+
+UP, RIGHT, DOWN, LEFT = range(4)
+PZ_ENVS = ["HoleyGrid", "HoleyGrid_2a", "HoleyGrid_4a", "Maze7", "Mazes7"]
+OBS_TYPES = ["full", "radius", "action", "object", "rad", "radius+object"]
+
+# PettingZoo warns about Object's negative offsets in a 2-D array ("graphical observation");
+# SB3 recommends flattening 2-D observations. Both are advice, not failures.
+pytestmark = pytest.mark.filterwarnings(
+    "ignore:The observation contains negative numbers:UserWarning",
+    "ignore:Your observation .* has an unconventional shape:UserWarning",
+)
+
+
+def _render_env_fn(name, obs):
+    """render_test first builds a "human" env only to read metadata["render_modes"]; these envs
+    have no human mode (the constructor rejects it), so that probe gets a render-less env. Every
+    mode render_test then checks is one of the metadata's, passed through unchanged."""
+
+    def make(render_mode=None):
+        mode = None if render_mode == "human" else render_mode
+        return crop_marl.env(name, observation=obs, render_mode=mode)
+
+    return make
+
+
+# ---------------------------------------------------------------- PettingZoo's own tests
+
+
+@pytest.mark.parametrize("obs", OBS_TYPES)
+@pytest.mark.parametrize("name", PZ_ENVS)
+def test_pettingzoo_api_test(name, obs):
+    api_test(crop_marl.env(name, observation=obs), num_cycles=1000)
+
+
+@pytest.mark.parametrize("obs", OBS_TYPES)
+@pytest.mark.parametrize("name", PZ_ENVS)
+def test_pettingzoo_parallel_api_test(name, obs):
+    parallel_api_test(crop_marl.parallel_env(name, observation=obs), num_cycles=1000)
+
+
+@pytest.mark.parametrize("obs", OBS_TYPES)
+@pytest.mark.parametrize("name", PZ_ENVS)
+def test_pettingzoo_seed_tests(name, obs):
+    seed_test(functools.partial(crop_marl.env, name, observation=obs), num_cycles=500)
+    parallel_seed_test(functools.partial(crop_marl.parallel_env, name, observation=obs))
+
+
+@pytest.mark.parametrize("obs", ["full", "radius"])
+@pytest.mark.parametrize("name", PZ_ENVS)
+def test_pettingzoo_render_test(name, obs):
+    render_test(_render_env_fn(name, obs))
+
+
+def test_pettingzoo_api_test_with_random_starts_and_agent_count():
+    api_test(crop_marl.env("Mazes9", n_agents=3, random_start=True, observation="action"))
+    parallel_api_test(crop_marl.parallel_env("HoleyGridShift", n_agents=2, random_start=True))
+
+
+def test_spaces_are_cached_objects():
+    env = crop_marl.parallel_env("HoleyGrid_2a", observation="radius")
+    assert env.observation_space("agent_0") is env.observation_space("agent_0")
+    assert env.observation_space("agent_0") is env.observation_space("agent_1")
+    assert env.action_space("agent_0") is env.action_space("agent_1")
+    assert env.action_space("agent_0") == gymnasium.spaces.Discrete(4)
+
+
+def test_metadata_name_carries_a_version():
+    assert crop_marl.parallel_env("HoleyGridShift2_2a").metadata["name"] == (
+        "holey_grid_shift2_2a_v0"
+    )
+    assert crop_marl.parallel_env("Maze7").metadata["name"] == "maze7_v0"
+
+
+# ---------------------------------------------------------------- Gymnasium and SB3 checkers
+
+
+@pytest.mark.parametrize("env_id", crop_marl.GYM_IDS)
+def test_gymnasium_and_sb3_check_env_full(env_id):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # gymnasium's checker must not even warn
+        gym_check_env(gymnasium.make(env_id, observation="full").unwrapped)
+    sb3_check_env(gymnasium.make(env_id, observation="full"))
+
+
+@pytest.mark.parametrize("obs", OBS_TYPES)
+@pytest.mark.parametrize("env_id", ["crop_marl/HoleyGrid-v0", "crop_marl/Mazes7-v0"])
+def test_gymnasium_and_sb3_check_env_observations(env_id, obs):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gym_check_env(gymnasium.make(env_id, observation=obs).unwrapped)
+    sb3_check_env(gymnasium.make(env_id, observation=obs))
+
+
+@pytest.mark.parametrize("mode", ["ansi", "rgb_array"])
+def test_gymnasium_check_env_renders(mode):
+    gym_check_env(gymnasium.make("crop_marl/Maze7-v0", render_mode=mode).unwrapped)
+
+
+def test_gym_ids_are_every_one_agent_env():
+    one_agent = [n for n in crop_marl.names() if get_spec(n).n_agents == 1]
+    assert crop_marl.GYM_IDS == [f"crop_marl/{n}-v0" for n in one_agent]
+    for n in one_agent:
+        spec = gymnasium.spec(f"crop_marl/{n}-v0")
+        assert spec.max_episode_steps == get_spec(n).max_steps
+        assert spec.reward_threshold == pytest.approx(get_spec(n).optimal_return - 2)
+    assert gymnasium.spec("crop_marl/HoleyGrid-v0").reward_threshold == 40
+
+
+# ---------------------------------------------------------------- rewards and termination
+
+
+def _at(name, cell, **options):
+    env = crop_marl.parallel_env(name, **options)
+    env.reset(seed=0, options={"starts": [list(cell)]})
+    return env
+
+
+def test_goal_gives_49_and_terminates():
+    env = _at("HoleyGrid", (1, 6))
+    obs, rew, term, trunc, infos = env.step({"agent_0": RIGHT})
+    assert rew == {"agent_0": 49}
+    assert term == {"agent_0": True} and trunc == {"agent_0": False}
+    assert infos["agent_0"] == {
+        "is_success": True,
+        "fell_in_hole": False,
+        "TimeLimit.truncated": False,
+    }
+    assert env.agents == []
+    assert obs["agent_0"][1, 7] == AGENT  # the last observation shows where it ended
+
+
+def test_hole_gives_minus_51_and_terminates():
+    env = _at("HoleyGrid", (1, 2))
+    _, rew, term, trunc, infos = env.step({"agent_0": RIGHT})
+    assert rew == {"agent_0": -51}
+    assert term["agent_0"] and not trunc["agent_0"]
+    assert infos["agent_0"]["fell_in_hole"] and not infos["agent_0"]["is_success"]
+    assert not infos["agent_0"]["TimeLimit.truncated"]
+
+
+@pytest.mark.parametrize("action", [UP, LEFT])
+def test_wall_bump_stays_and_costs_1(action):
+    env = _at("HoleyGrid", (1, 1))
+    before, _ = env.reset(seed=0)
+    obs, rew, term, trunc, infos = env.step({"agent_0": action})
+    np.testing.assert_array_equal(obs["agent_0"], before["agent_0"])
+    assert env.core.world.positions[0] == (1, 1)
+    assert rew == {"agent_0": -1} and not term["agent_0"] and not trunc["agent_0"]
+    assert not any(infos["agent_0"].values())
+
+
+def test_plain_step_costs_1():
+    env = _at("HoleyGrid", (1, 1))
+    obs, rew, *_ = env.step({"agent_0": DOWN})
+    assert rew == {"agent_0": -1} and obs["agent_0"][2, 1] == AGENT and obs["agent_0"][1, 1] == 1
+
+
+@pytest.mark.parametrize(
+    ("name", "limit"),
+    [("HoleyGrid", 100), ("HoleyGrid_2a", 100), ("Maze7", 100), ("Maze15", 200), ("Mazes15", 200)],
+)
+def test_truncation_at_max_steps(name, limit):
+    env = crop_marl.parallel_env(name)
+    env.reset(seed=0)
+    total = dict.fromkeys(env.agents, 0.0)
+    for t in range(1, limit + 1):
+        _, rew, term, trunc, infos = env.step(dict.fromkeys(env.agents, LEFT))  # col 0 is wall
+        for a, r in rew.items():
+            total[a] += r
+        assert not any(term.values())
+        if t < limit:
+            assert not any(trunc.values()) and env.agents
+            assert not any(i["TimeLimit.truncated"] for i in infos.values())
+    assert all(trunc.values()) and len(trunc) == len(total)
+    assert all(i["TimeLimit.truncated"] for i in infos.values())
+    assert env.agents == []
+    assert all(v == -limit for v in total.values())
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(dict.fromkeys(env.possible_agents, LEFT))
+
+
+def test_gym_truncation_at_max_steps_and_info():
+    env = gymnasium.make("crop_marl/Maze15-v0")
+    env.reset(seed=0)
+    for t in range(1, 201):
+        _, rew, term, trunc, info = env.step(LEFT)
+        assert rew == -1 and not term
+        assert trunc == (t == 200)
+    assert info["TimeLimit.truncated"] is True
+
+
+def test_max_steps_option_and_goal_on_the_last_step():
+    env = _at("HoleyGrid", (1, 6), max_steps=1)
+    _, rew, term, trunc, infos = env.step({"agent_0": RIGHT})
+    assert rew["agent_0"] == 49 and term["agent_0"] and not trunc["agent_0"]
+    assert not infos["agent_0"]["TimeLimit.truncated"]
+    # with two agents, the one that finishes on the last step is terminated, the other truncated
+    env = crop_marl.parallel_env("HoleyGrid_2a", max_steps=1)
+    env.reset(seed=0, options={"starts": [[1, 6], [2, 1]]})
+    _, rew, term, trunc, infos = env.step({"agent_0": RIGHT, "agent_1": LEFT})
+    assert term == {"agent_0": True, "agent_1": False}
+    assert trunc == {"agent_0": False, "agent_1": True}
+    assert infos["agent_1"]["TimeLimit.truncated"] and not infos["agent_0"]["TimeLimit.truncated"]
+
+
+def test_gym_view_rules():
+    env = gymnasium.make("crop_marl/HoleyGrid-v0")
+    env.reset(seed=0, options={"starts": [[1, 6]]})
+    _, rew, term, trunc, info = env.step(RIGHT)
+    assert (rew, term, trunc) == (49, True, False) and info["is_success"]
+    env.reset(seed=0, options={"starts": [[1, 2]]})
+    _, rew, term, trunc, info = env.step(RIGHT)
+    assert (rew, term, trunc) == (-51, True, False) and info["fell_in_hole"]
+    obs0, _ = env.reset(seed=0)
+    obs, rew, term, trunc, _ = env.step(UP)
+    assert (rew, term, trunc) == (-1, False, False)
+    np.testing.assert_array_equal(obs, obs0)
+
+
+# ---------------------------------------------------------------- optimal returns by walking
+
+
+@pytest.mark.parametrize("name", list(OPTIMAL_RETURNS))
+def test_optimal_return_by_walking_a_shortest_path(name):
+    expected = OPTIMAL_RETURNS[name]
+    layout = get_spec(name).layouts[0]
+    assert crop_marl.grid.optimal_return(layout) == expected
+    actions = bfs_actions(np.array(layout.grid), tuple(int(v) for v in layout.starts[0]))
+    assert len(actions) == 50 - expected
+    # Parallel view
+    env = crop_marl.parallel_env(name)
+    env.reset(seed=0)
+    total = 0.0
+    for k, a in enumerate(actions):
+        _, rew, term, trunc, infos = env.step({"agent_0": a})
+        total += rew["agent_0"]
+        assert term["agent_0"] == (k == len(actions) - 1) and not trunc["agent_0"]
+    assert total == expected and infos["agent_0"]["is_success"]
+    assert get_spec(name).optimal_return == expected
+    # Gymnasium view
+    genv = gymnasium.make(f"crop_marl/{name}-v0")
+    genv.reset(seed=0)
+    returns = [genv.step(a)[1] for a in actions]
+    assert sum(returns) == expected
+
+
+# ---------------------------------------------------------------- determinism and pickling
+
+
+def _run(env, seed, steps, action_seed, reset_seeds=()):
+    """Trajectory of ``steps`` random joint actions, resetting (without a seed unless one of
+    ``reset_seeds`` is next) whenever the episode ends."""
+    rng = np.random.default_rng(action_seed)
+    seeds = list(reset_seeds)
+    out = []
+    obs, infos = env.reset(seed=seed)
+    out.append(("reset", obs, infos))
+    for _ in range(steps):
+        actions = {a: int(rng.integers(4)) for a in env.agents}
+        step = env.step(actions)
+        out.append(("step", actions, *step))
+        if not env.agents:
+            obs, infos = env.reset(seed=seeds.pop(0) if seeds else None)
+            out.append(("reset", obs, infos))
+    return out
+
+
+def _same(a, b):
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (tuple, list)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b)
+    return type(a) is type(b) and a == b
+
+
+@pytest.mark.parametrize(
+    ("name", "options"),
+    [
+        ("HoleyGrid", {"observation": "full"}),
+        ("HoleyGrid_4a", {"observation": "radius+object"}),
+        ("Mazes7", {"observation": "rad"}),
+        ("Mazes11", {"observation": "object"}),
+        ("Maze7", {"random_start": True, "observation": "action"}),
+        ("HoleyGrid_2a", {"random_start": True, "observation": "rad"}),
+    ],
+)
+def test_many_step_same_seed_determinism(name, options):
+    a = _run(crop_marl.parallel_env(name, **options), 7, 600, 1, reset_seeds=[3, None, 5])
+    b = _run(crop_marl.parallel_env(name, **options), 7, 600, 1, reset_seeds=[3, None, 5])
+    assert sum(1 for e in a if e[0] == "reset") >= 3
+    assert _same(a, b)
+    # and a different seed gives a different run where the env has anything random to draw
+    c = _run(crop_marl.parallel_env(name, **options), 8, 600, 1, reset_seeds=[4, None, 6])
+    if name in ("Mazes7", "Mazes11") or options.get("random_start") or options["observation"] == "rad":
+        assert not _same(a, c)
+
+
+def test_gym_view_many_step_determinism():
+    def run(seed):
+        env = gymnasium.make("crop_marl/Mazes9-v0", observation="rad", random_start=True)
+        rng = np.random.default_rng(0)
+        out = [env.reset(seed=seed)]
+        for _ in range(600):
+            step = env.step(int(rng.integers(4)))
+            out.append(step)
+            if step[2] or step[3]:
+                out.append(env.reset())
+        return out
+
+    assert _same(run(1), run(1))
+    assert not _same(run(1), run(2))
+
+
+def test_pickle_round_trip_of_a_parallel_env():
+    env = crop_marl.parallel_env("Mazes7", observation="rad", random_start=True)
+    env.reset(seed=3)
+    for _ in range(5):
+        env.step({a: RIGHT for a in env.agents})
+    mid = pickle.loads(pickle.dumps(env))
+    fresh = pickle.loads(pickle.dumps(crop_marl.parallel_env("Mazes7", observation="rad", random_start=True)))
+    deep = copy.deepcopy(env)
+    for other in (mid, fresh, deep):
+        assert other.possible_agents == env.possible_agents
+        assert other.observation_space("agent_0") == env.observation_space("agent_0")
+        assert _same(_run(other, 11, 300, 2), _run(env, 11, 300, 2))
+
+
+def test_pickle_round_trip_of_a_multi_agent_env():
+    env = crop_marl.parallel_env("HoleyGrid_4a", observation="object")
+    env.reset(seed=0)
+    env.step({a: DOWN for a in env.agents})
+    copy_ = pickle.loads(pickle.dumps(env))
+    assert _same(_run(copy_, 5, 200, 9), _run(env, 5, 200, 9))
+
+
+# ---------------------------------------------------------------- pools
+
+
+def _draws(env, seed, n=40):
+    env.reset(seed=seed)
+    seq = [env.core.layout]
+    for _ in range(n - 1):
+        env.reset()
+        seq.append(env.core.layout)
+    return seq
+
+
+def test_pool_draws_follow_the_reset_seed():
+    env = crop_marl.parallel_env("Mazes7")
+    a = _draws(env, 1)
+    assert _draws(env, 1) == a
+    assert _draws(crop_marl.parallel_env("Mazes7"), 1) == a
+    assert _draws(env, 2) != a
+    assert len(set(a)) > 5  # the sequence really wanders over the pool
+    pool = set(get_spec("Mazes7").layouts)
+    assert set(a) <= pool
+
+
+def test_pool_draws_ignore_global_random_state():
+    env = crop_marl.parallel_env("Mazes9")
+    np.random.seed(0)
+    a = _draws(env, 4)
+    np.random.seed(1)
+    np.random.random(100)
+    assert _draws(env, 4) == a
+
+
+def test_layout_index_option_picks_the_map():
+    env = crop_marl.parallel_env("Mazes7")
+    env.reset(seed=0, options={"layout_index": 17})
+    assert env.core.layout is get_spec("Mazes7").layouts[17]
+    with pytest.raises(ValueError, match=r"layout_index must be an integer in \[0, 99\], got 100"):
+        env.reset(options={"layout_index": 100})
+
+
+@pytest.mark.parametrize("copier", [copy.deepcopy, lambda e: pickle.loads(pickle.dumps(e))])
+def test_copies_before_reset_do_not_share_draws(copier):
+    env = crop_marl.parallel_env("Mazes11", observation="rad")
+    one, two = copier(env), copier(env)
+    a, b = _draws(one, 1), _draws(two, 2)
+    assert a != b
+    # unseeded first resets draw fresh entropy for each copy
+    assert _draws(copier(env), None) != _draws(copier(env), None)
+    # and copies reset with the same seed agree
+    assert _draws(copier(env), 9) == _draws(copier(env), 9)
+
+
+def test_gym_pool_draws_follow_the_seed():
+    def draws(seed):
+        env = gymnasium.make("crop_marl/DistinctMazes7-v0")
+        env.reset(seed=seed)
+        seq = [env.unwrapped.core.layout]
+        for _ in range(30):
+            env.reset()
+            seq.append(env.unwrapped.core.layout)
+        return seq
+
+    assert draws(0) == draws(0)
+    assert draws(0) != draws(1)
+
+
+# ---------------------------------------------------------------- registry, names and agents
+
+
+@pytest.mark.parametrize("name", crop_marl.names())
+def test_every_registered_env_loads_and_steps(name):
+    spec = get_spec(name)
+    assert spec.family in ("holey", "maze")
+    assert spec.max_steps in (100, 200)
+    for other in spec.evaluate_on:
+        assert other in crop_marl.names()
+        assert get_spec(other).layouts[0].shape == spec.layouts[0].shape
+    env = crop_marl.parallel_env(name, observation="radius")
+    obs, infos = env.reset(seed=0)
+    assert env.agents == [f"agent_{i}" for i in range(spec.n_agents)]
+    _, rew, *_ = env.step(dict.fromkeys(env.agents, DOWN))
+    assert set(rew) == set(env.possible_agents)
+    assert all(env.observation_space(a).contains(o) for a, o in obs.items())
+
+
+def test_registry_family_protocols():
+    assert get_spec("HoleyGrid").protocol.episodes == 1
+    assert get_spec("HoleyGrid").protocol.deterministic is True
+    assert get_spec("Mazes7").protocol.episodes == 100
+    assert get_spec("Mazes7").protocol.deterministic is False
+    assert get_spec("HoleyGrid").evaluate_on == ("HoleyGridShift", "HoleyGridTarget")
+    assert get_spec("HoleyGrid").paper == "Train"
+
+
+def test_agent_names_in_reading_order():
+    env = crop_marl.parallel_env("HoleyGrid_4a")
+    env.reset(seed=0)
+    assert env.possible_agents == ["agent_0", "agent_1", "agent_2", "agent_3"]
+    assert env.core.world.positions == [(1, 1), (2, 1), (3, 1), (4, 1)]
+    env = crop_marl.parallel_env("HoleyGrid", n_agents=3)
+    env.reset(seed=0)
+    assert env.core.world.positions == [(1, 1), (2, 1), (3, 1)]
+    env = crop_marl.parallel_env("HoleyGrid_4a", n_agents=2)
+    env.reset(seed=0)
+    assert env.core.world.positions == [(1, 1), (2, 1)]
+
+
+def test_random_starts_are_distinct_free_cells_in_reading_order():
+    env = crop_marl.parallel_env("Mazes9", n_agents=3, random_start=True)
+    seen = set()
+    for seed in range(30):
+        env.reset(seed=seed)
+        cells = env.core.world.positions
+        assert len(set(cells)) == 3 and cells == sorted(cells)
+        assert all(env.core.layout.grid[c] == FIELD for c in cells)
+        seen.update(cells)
+    assert len(seen) > 10
+
+
+# ---------------------------------------------------------------- bad input
+
+
+def test_unknown_env_name_lists_known_names():
+    with pytest.raises(ValueError, match=r"unknown environment 'HoleyGird'.*HoleyGrid.*Maze7"):
+        crop_marl.parallel_env("HoleyGird")
+    with pytest.raises(ValueError, match=r"unknown environment 'Nope'.*Mazes11"):
+        crop_marl.env("Nope")
+    with pytest.raises(ValueError, match=r"unknown environment"):
+        crop_marl.GridEnv("Nope")
+
+
+@pytest.mark.parametrize(
+    ("options", "pattern"),
+    [
+        ({"n_agents": 0}, r"n_agents must be an integer in \[1, 28\], got 0"),
+        ({"n_agents": 29}, r"n_agents must be an integer in \[1, 28\], got 29"),
+        ({"n_agents": 2.0}, r"n_agents .* got 2\.0"),
+        ({"n_agents": True}, r"n_agents .* got True"),
+        ({"max_steps": 0}, r"max_steps must be an integer in \[1, 100000\], got 0"),
+        ({"max_steps": -5}, r"max_steps .* got -5"),
+        ({"random_start": "yes"}, r"random_start must be True or False, got 'yes'"),
+        ({"render_mode": "human"}, r"render_mode must be one of \['ansi', 'rgb_array'\].*'human'"),
+    ],
+)
+def test_invalid_options(options, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        crop_marl.parallel_env("HoleyGrid", **options)
+
+
+@pytest.mark.filterwarnings("ignore:.*not in the possible render_modes")
+def test_invalid_gym_options():
+    # (gymnasium.make itself turns "human" into rgb_array + its HumanRendering wrapper)
+    with pytest.raises(ValueError, match=r"render_mode .*'human'"):
+        crop_marl.GridEnv("HoleyGrid", render_mode="human")
+    with pytest.raises(ValueError, match=r"render_mode .*'bogus'"):
+        gymnasium.make("crop_marl/HoleyGrid-v0", render_mode="bogus")
+    with pytest.raises(ValueError, match=r"max_steps .* got 0"):
+        gymnasium.make("crop_marl/HoleyGrid-v0", max_steps=0)
+
+
+def test_too_many_agents_for_a_small_layout():
+    spec = spec_from_text("#####\n#A G#\n#####", "tiny")
+    assert crop_marl.parallel_env(spec, n_agents=2).core.n_agents == 2
+    with pytest.raises(ValueError, match=r"n_agents must be an integer in \[1, 2\], got 3"):
+        crop_marl.parallel_env(spec, n_agents=3)
+
+
+@pytest.mark.parametrize("bad", [5, -1, "up", 1.0, None])
+def test_invalid_actions(bad):
+    env = crop_marl.parallel_env("HoleyGrid_2a")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"action for agent_0 must be an integer in 0\.\.3, got"):
+        env.step({"agent_0": bad, "agent_1": 0})
+    genv = crop_marl.GridEnv("HoleyGrid")
+    genv.reset(seed=0)
+    with pytest.raises(ValueError, match=r"action must be an integer in 0\.\.3, got " + repr(bad)):
+        genv.step(bad)
+
+
+def test_missing_agent_in_the_action_dict():
+    env = crop_marl.parallel_env("HoleyGrid_2a")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"no action for agent_1"):
+        env.step({"agent_0": 0})
+
+
+def test_numpy_integer_actions_are_accepted():
+    env = crop_marl.parallel_env("HoleyGrid")
+    env.reset(seed=0)
+    _, rew, *_ = env.step({"agent_0": np.int64(2)})
+    assert rew == {"agent_0": -1}
+
+
+def test_stepping_a_finished_env_asks_for_reset():
+    env = crop_marl.parallel_env("HoleyGrid")
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step({"agent_0": 0})  # never reset
+    env.reset(seed=0, options={"starts": [[1, 2]]})
+    env.step({"agent_0": RIGHT})  # into the hole
+    with pytest.raises(RuntimeError, match=r"finished episode.*reset"):
+        env.step({"agent_0": RIGHT})
+    genv = crop_marl.GridEnv("HoleyGrid")
+    with pytest.raises(RuntimeError, match="reset"):
+        genv.step(0)
+    genv.reset(seed=0, options={"starts": [[1, 6]]})
+    genv.step(RIGHT)
+    with pytest.raises(RuntimeError, match=r"finished episode.*reset"):
+        genv.step(RIGHT)
+    # through gymnasium.make's wrappers too
+    made = gymnasium.make("crop_marl/HoleyGrid-v0")
+    made.reset(seed=0, options={"starts": [[1, 6]]})
+    made.step(RIGHT)
+    with pytest.raises(RuntimeError, match="reset"):
+        made.step(RIGHT)
+
+
+@pytest.mark.parametrize(
+    ("starts", "pattern"),
+    [
+        ([[0, 0], [2, 1]], r"start \(0, 0\) is not a free cell"),
+        ([[1, 3], [2, 1]], r"start \(1, 3\) is not a free cell"),  # a hole
+        ([[1, 7], [2, 1]], r"start \(1, 7\) is not a free cell"),  # the goal
+        ([[1, 1], [1, 1]], r"starts must be distinct cells"),
+        ([[1, 1]], r"starts must be 2 \(row, col\) integer pairs"),
+        ([[1, 1], [2, 1], [3, 1]], r"starts must be 2 \(row, col\) integer pairs"),
+        ([[1.0, 1.0], [2.0, 1.0]], r"integer pairs"),
+        ([[9, 9], [2, 1]], r"start \(9, 9\) is not a free cell"),
+    ],
+)
+def test_bad_reset_starts(starts, pattern):
+    env = crop_marl.parallel_env("HoleyGrid_2a")
+    with pytest.raises(ValueError, match=pattern):
+        env.reset(seed=0, options={"starts": starts})
+
+
+def test_bad_gym_reset_starts():
+    env = gymnasium.make("crop_marl/Maze7-v0")
+    with pytest.raises(ValueError, match=r"start \(2, 2\) is not a free cell"):
+        env.reset(seed=0, options={"starts": [[2, 2]]})
+
+
+# ---------------------------------------------------------------- rendering
+
+HOLEY_TEXT = "#########\n#A HHH G#\n#       #\n#       #\n#       #\n#  HHH  #\n#########\n"
+
+
+def test_ansi_shows_the_map():
+    env = crop_marl.parallel_env("HoleyGrid", render_mode="ansi")
+    env.reset(seed=0)
+    assert env.render() == HOLEY_TEXT
+    env.step({"agent_0": DOWN})
+    assert env.render() == HOLEY_TEXT.replace("#A HHH", "#  HHH", 1).replace(
+        "#       #", "#A      #", 1
+    )
+    env = crop_marl.parallel_env("HoleyGrid_2a", render_mode="ansi")
+    env.reset(seed=0)
+    lines = env.render().splitlines()
+    assert lines[1] == "#0 HHH G#" and lines[2] == "#1      #"
+    genv = gymnasium.make("crop_marl/Maze7-v0", render_mode="ansi")
+    genv.reset(seed=0)
+    assert genv.render() == "\n".join(
+        ["#######", "#    G#", "# ### #", "# #   #", "### # #", "#A  # #", "#######"]
+    ) + "\n"
+
+
+def test_render_none_without_a_mode():
+    env = crop_marl.parallel_env("HoleyGrid")
+    env.reset(seed=0)
+    assert env.render() is None
+
+
+def test_rgb_array_shape_and_agent_colours():
+    env = crop_marl.parallel_env("HoleyGrid_4a", render_mode="rgb_array")
+    env.reset(seed=0)
+    img = env.render()
+    assert img.shape == (7 * 24, 9 * 24, 3) and img.dtype == np.uint8
+    centre = [tuple(img[r * 24 + 12, c * 24 + 12]) for r, c in env.core.world.positions]
+    assert len(set(centre)) == 4  # one colour per agent
+    field = tuple(img[3 * 24 + 12, 5 * 24 + 12])
+    wall = tuple(img[12, 12])
+    goal = tuple(img[1 * 24 + 12, 7 * 24 + 12])
+    hole = tuple(img[1 * 24 + 12, 3 * 24 + 12])
+    assert len({field, wall, goal, hole, *centre}) == 8
+    genv = gymnasium.make("crop_marl/Maze11-v0", render_mode="rgb_array")
+    genv.reset(seed=0)
+    assert genv.render().shape == (11 * 24, 11 * 24, 3)
+
+
+def test_coverage_radius_is_clipped_at_borders():
+    full = crop_marl.parallel_env("HoleyGrid").reset(seed=0)[0]["agent_0"]
+    mask = render.coverage(Radius(2), full, (1, 1))
+    expected = np.zeros((7, 9), dtype=bool)
+    expected[0:4, 0:4] = True
+    np.testing.assert_array_equal(mask, expected)
+    mask = render.coverage(Radius(1), full, (3, 4))
+    expected = np.zeros((7, 9), dtype=bool)
+    expected[2:5, 3:6] = True
+    np.testing.assert_array_equal(mask, expected)
+
+
+def test_coverage_action_is_the_four_neighbours():
+    full = crop_marl.parallel_env("HoleyGrid").reset(seed=0)[0]["agent_0"]
+    mask = render.coverage(Action(), full, (1, 1))
+    assert sorted(map(tuple, np.argwhere(mask))) == [(0, 1), (1, 0), (1, 2), (2, 1)]
+
+
+def test_coverage_object_is_the_nearest_cells():
+    full = crop_marl.parallel_env("HoleyGrid").reset(seed=0)[0]["agent_0"]
+    mask = render.coverage(Object(), full, (1, 1))
+    # nearest wall (0, 1), field (1, 2), goal (1, 7), hole (1, 3)
+    assert sorted(map(tuple, np.argwhere(mask))) == [(0, 1), (1, 2), (1, 3), (1, 7)]
+    maze = crop_marl.parallel_env("Maze7").reset(seed=0)[0]["agent_0"]
+    # an absent type (holes in a maze) marks nothing
+    mask = render.coverage(Object(), maze, (5, 1))
+    assert sorted(map(tuple, np.argwhere(mask))) == [(1, 5), (4, 1), (5, 2)]
+
+
+def test_coverage_rgb_tints_each_agent():
+    env = crop_marl.parallel_env("HoleyGrid_2a", observation="radius")
+    env.reset(seed=0)
+    img = render.coverage_rgb(env.core.world, Radius(1))
+    plain = render.rgb_array(env.core.world)
+    assert img.shape == plain.shape and img.dtype == np.uint8
+    far = (5 * 24 + 12, 7 * 24 + 12)  # outside both windows
+    assert tuple(img[far]) == tuple(plain[far])
+    near = (3 * 24 + 12, 2 * 24 + 12)  # inside agent_1's window only
+    assert tuple(img[near]) != tuple(plain[near])
