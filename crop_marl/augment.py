@@ -92,11 +92,16 @@ class Rad(ObservationType):
         if not isinstance(self.crop, (int, float)) or not 0 < self.crop <= 1:
             raise ValueError(f"RAD crop must be a share in (0, 1] of each side, got {self.crop!r}")
         cut = tuple(self.cutout) if isinstance(self.cutout, (list, tuple)) else None
-        if cut is None or len(cut) != 2 or not 0 <= cut[0] <= cut[1] < 1:
+        numeric = cut is not None and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in cut
+        )
+        if not numeric or len(cut) != 2 or not 0 <= cut[0] <= cut[1] < 1:
             raise ValueError(
                 f"RAD cutout must be (low, high) with 0 <= low <= high < 1, got {self.cutout!r}"
             )
         object.__setattr__(self, "cutout", (float(cut[0]), float(cut[1])))
+        if not isinstance(self.augment, (bool, np.bool_)):
+            raise ValueError(f"RAD augment must be True or False, got {self.augment!r}")
         object.__setattr__(self, "_rng", np.random.default_rng(self.seed))
 
     def space(self, full: Box, agent: Any = None) -> Box:

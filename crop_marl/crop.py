@@ -419,13 +419,17 @@ def make_observation(spec: ObservationSpec) -> ObservationType:
         params["rho"] = tuple(params["rho"])
     if "objects" in params and isinstance(params["objects"], list):
         params["objects"] = tuple(params["objects"])
-    return cls(**params)
+    try:
+        return cls(**params)
+    except ValueError as err:  # a bad parameter value: say what is valid, as for a bad name
+        raise ValueError(f"{err}; valid types:\n{valid_observations()}") from None
 
 
 def parse_observation_arg(text: str) -> ObservationSpec:
-    """The CLI form: ``radius``, ``radius:rho=3``, ``object:eta=2``, ``radius+action``.
+    """The CLI form: ``radius``, ``radius:rho=3``, ``object:eta=2``, ``radius+action``,
+    ``rad:crop=0.9;augment=false``.
 
-    Values are integers, or comma-separated lists of integers or names.
+    Values are integers, decimals, ``true``/``false``, or comma-separated lists of them or names.
     """
     parts = []
     for part in text.split("+"):
@@ -446,8 +450,19 @@ def _parse_value(key: str, value: str) -> Any:
         if len(nums) % 2:
             raise ValueError(f"moves needs pairs of integers, got {value!r}")
         return [(nums[i], nums[i + 1]) for i in range(0, len(nums), 2)]
-    items = [v.strip() for v in value.split(",")]
-    parsed = [int(v) if v.lstrip("-").isdigit() else v for v in items]
+    parsed = [_parse_scalar(v.strip()) for v in value.split(",")]
     if key == "objects":
         return parsed
     return parsed[0] if len(parsed) == 1 else parsed
+
+
+def _parse_scalar(text: str) -> Any:
+    """``3`` → 3, ``0.9`` → 0.9, ``true``/``false`` → bool; anything else stays a string."""
+    if text.lstrip("-").isdigit():
+        return int(text)
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    try:
+        return float(text)
+    except ValueError:
+        return text

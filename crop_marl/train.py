@@ -271,7 +271,7 @@ class ProtocolEval(BaseCallback):
             else:
                 self.targets.append(self._target(target.label, options, seed))
         self.next_eval = 0
-        self.last_eval_step = -1
+        self._fresh = self._stop = False
         self.rows: list[dict[str, float]] = []
         self.eval_seconds = 0.0
         self.start_time = time.perf_counter()
@@ -305,7 +305,6 @@ class ProtocolEval(BaseCallback):
                 self.logger.record(f"eval/{key}", value)
         self.logger.dump(self.num_timesteps)
         self.rows.append(row)
-        self.last_eval_step = self.num_timesteps
         return row
 
     def _write(self, row: dict[str, float]) -> None:
@@ -316,24 +315,33 @@ class ProtocolEval(BaseCallback):
         self._csv.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
         self._file.flush()
 
+    # SB3 calls on_rollout_start after each update, so evaluating there scores the model that
+    # exists at that step count; evaluating inside _on_step would score it one update early.
     def _on_training_start(self) -> None:
         self.start_time = time.perf_counter()
         self.evaluate_all()
+        self._fresh = True
+        self._stop = False
         self.next_eval = self.config.eval_every
 
-    def _on_step(self) -> bool:
+    def _on_rollout_start(self) -> None:
         if self.num_timesteps < self.next_eval:
-            return True
+            return
         while self.next_eval <= self.num_timesteps:
             self.next_eval += self.config.eval_every
         row = self.evaluate_all()
+        self._fresh = True
         if self.config.stop is not None and row["validation/return"] >= self.config.stop:
-            self.stopped_early = True
-            return False
-        return True
+            self.stopped_early = self._stop = True
+
+    def _on_step(self) -> bool:
+        return not self._stop  # False ends learn() before the next update
+
+    def _on_rollout_end(self) -> None:
+        self._fresh = False  # an update follows
 
     def _on_training_end(self) -> None:
-        if self.last_eval_step != self.num_timesteps:
+        if not self._fresh:
             self.evaluate_all()
         if self._csv is not None:
             self._file.close()
