@@ -97,7 +97,7 @@ def action(
     )
 
 
-@lru_cache(maxsize=8192)
+@lru_cache(maxsize=1024)  # one entry per (shape, cell): ~100 KB each at 101x101
 def _nearest_first(shape: tuple[int, int], pos: Pos) -> tuple[NDArray[np.intp], NDArray[np.int8]]:
     """Every cell ordered nearest first from ``pos`` (Euclidean, ties in reading order).
 

@@ -169,7 +169,7 @@ def load_layout(path: str | Path) -> Layout:
         LayoutError: see :func:`parse_layout`.
     """
     path = Path(path)
-    return parse_layout(path.read_text(encoding="utf-8"), str(path))
+    return parse_layout(path.read_text(encoding="utf-8-sig"), str(path))  # a BOM is not a cell
 
 
 def shortest_path(grid: NDArray[np.int8], start: tuple[int, int]) -> int | None:

@@ -58,10 +58,12 @@ class GridEnv(gymnasium.Env):
     def step(self, action: Any):
         if self._finished:
             raise RuntimeError("step() called on a finished episode: call reset() first")
-        if not (isinstance(action, (int, np.integer)) and 0 <= action < 4):
+        # a 0-d integer array (what SB3's predict returns) is an action too, as in Discrete
+        a = action[()] if isinstance(action, np.ndarray) and action.shape == () else action
+        if not (isinstance(a, (int, np.integer)) and 0 <= a < 4):
             raise ValueError(f"action must be an integer in 0..3, got {action!r}")
         core = self.core
-        rewards, terms, truncated = core.world.step((int(action),))
+        rewards, terms, truncated = core.world.step((int(a),))
         terminated = terms[0]
         self._finished = terminated or truncated
         obs = core.observe(0, self.np_random)

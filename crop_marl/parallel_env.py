@@ -135,9 +135,11 @@ class GridParallelEnv(ParallelEnv, EzPickle):
             if agent not in actions:
                 raise ValueError(f"no action for {agent}; step() needs one for each of {acting}")
             a = actions[agent]
-            if not (isinstance(a, (int, np.integer)) and 0 <= a < 4):
+            # a 0-d integer array (what policy.predict returns) is an action too, as in Discrete
+            v = a[()] if isinstance(a, np.ndarray) and a.shape == () else a
+            if not (isinstance(v, (int, np.integer)) and 0 <= v < 4):
                 raise ValueError(f"action for {agent} must be an integer in 0..3, got {a!r}")
-            joint[index[agent]] = int(a)
+            joint[index[agent]] = int(v)
         rewards, terms, truncated = world.step(joint)
         rng = self._np_random
         obs, rew, term, trunc, infos = {}, {}, {}, {}, {}

@@ -148,10 +148,10 @@ def bfs_actions(grid: np.ndarray, start: tuple[int, int]) -> list[int]:
             return actions[::-1]
         for (dr, dc), a in DELTAS.items():
             nxt = (cell[0] + dr, cell[1] + dc)
-            if 0 <= nxt[0] < rows and 0 <= nxt[1] < cols and nxt not in parent:
-                if grid[nxt] in (1, 3):
-                    parent[nxt] = (cell, a)
-                    queue.append(nxt)
+            inside = 0 <= nxt[0] < rows and 0 <= nxt[1] < cols
+            if inside and nxt not in parent and grid[nxt] in (1, 3):
+                parent[nxt] = (cell, a)
+                queue.append(nxt)
     raise AssertionError(f"no path from {start}")
 
 

@@ -110,9 +110,10 @@ def test_same_seed_same_augmentation_different_seeds_differ():
 def test_rad_keeps_the_input_untouched_and_ignores_global_random_state():
     grid = _index_grid(7)
     before = grid.copy()
-    np.random.seed(0)
+    # the legacy global state is touched on purpose: RAD must not read it
+    np.random.seed(0)  # noqa: NPY002
     x = rad(grid, np.random.default_rng(5))
-    np.random.seed(1)
+    np.random.seed(1)  # noqa: NPY002
     y = rad(grid, np.random.default_rng(5))
     np.testing.assert_array_equal(grid, before)
     np.testing.assert_array_equal(x, y)

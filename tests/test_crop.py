@@ -282,14 +282,16 @@ def test_default_object_types_and_shapes():
     maze = crop_marl.parallel_env("Mazes11", observation="object")
     assert maze.observation_space("agent_0").shape == (3, 2)
     assert maze.core.observation.types == (WALL, FIELD, GOAL)
-    assert crop_marl.parallel_env("Maze7", observation={"type": "object", "eta": 2}).observation_space(
-        "agent_0"
-    ).shape == (6, 2)
+    assert crop_marl.parallel_env(
+        "Maze7", observation={"type": "object", "eta": 2}
+    ).observation_space("agent_0").shape == (6, 2)
     assert crop_marl.parallel_env("HoleyGrid_4a", observation="object").observation_space(
         "agent_0"
     ).shape == (5, 2)
     # explicit types by name, in the order given
-    env = crop_marl.parallel_env("HoleyGrid", observation={"type": "object", "objects": ["goal", "hole"]})
+    env = crop_marl.parallel_env(
+        "HoleyGrid", observation={"type": "object", "objects": ["goal", "hole"]}
+    )
     obs, _ = env.reset(seed=0)
     np.testing.assert_array_equal(obs["agent_0"], [[0, 6], [0, 2]])
 
@@ -426,7 +428,10 @@ def test_make_observation_errors_name_the_value_and_list_the_valid_types(spec, o
         ("radius:rho=3", {"type": "radius", "rho": 3}),
         ("radius:rho=1,2", {"type": "radius", "rho": [1, 2]}),
         ("object:eta=2", {"type": "object", "eta": 2}),
-        ("object:eta=2;objects=wall,goal", {"type": "object", "eta": 2, "objects": ["wall", "goal"]}),
+        (
+            "object:eta=2;objects=wall,goal",
+            {"type": "object", "eta": 2, "objects": ["wall", "goal"]},
+        ),
         ("action:moves=(-1,0),(1,0)", {"type": "action", "moves": [(-1, 0), (1, 0)]}),
         ("radius+action", [{"type": "radius"}, {"type": "action"}]),
         ("radius:rho=1+object:eta=2", [{"type": "radius", "rho": 1}, {"type": "object", "eta": 2}]),
@@ -490,11 +495,7 @@ def _aec_trajectory(env, seed, steps=300):
     for agent in env.agent_iter(steps):
         obs, rew, term, trunc, info = env.last()
         out.append((agent, np.array(obs), rew, term, trunc))
-        if term or trunc:
-            action = None
-        else:
-            action = int(rng.integers(4))
-        env.step(action)
+        env.step(None if term or trunc else int(rng.integers(4)))
         if not env.agents:
             env.reset()
     return out
@@ -550,6 +551,8 @@ def test_crop_as_supersuit_transform_on_gymnasium(env_id, crop, native):
 
 def test_object_default_types_as_a_transform_on_a_maze():
     # unbound, Object takes the holey default; its hole offsets are (0, 0) in a maze
-    wrapped = supersuit.observation_lambda_v0(gymnasium.make("crop_marl/Maze7-v0"), Object(), Object().space)
+    wrapped = supersuit.observation_lambda_v0(
+        gymnasium.make("crop_marl/Maze7-v0"), Object(), Object().space
+    )
     obs, _ = wrapped.reset(seed=0)
     np.testing.assert_array_equal(obs, [[-1, 0], [0, 1], [-4, 4], [0, 0]])

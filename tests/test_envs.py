@@ -6,6 +6,7 @@ from __future__ import annotations
 import copy
 import functools
 import pickle
+import re
 import warnings
 
 import gymnasium
@@ -68,7 +69,7 @@ def test_pettingzoo_seed_tests(name, obs):
     parallel_seed_test(functools.partial(crop_marl.parallel_env, name, observation=obs))
 
 
-@pytest.mark.parametrize("obs", ["full", "radius"])
+@pytest.mark.parametrize("obs", OBS_TYPES)
 @pytest.mark.parametrize("name", PZ_ENVS)
 def test_pettingzoo_render_test(name, obs):
     render_test(_render_env_fn(name, obs))
@@ -121,7 +122,7 @@ def test_gymnasium_check_env_renders(mode):
 
 def test_gym_ids_are_every_one_agent_env():
     one_agent = [n for n in crop_marl.names() if get_spec(n).n_agents == 1]
-    assert crop_marl.GYM_IDS == [f"crop_marl/{n}-v0" for n in one_agent]
+    assert [f"crop_marl/{n}-v0" for n in one_agent] == crop_marl.GYM_IDS
     for n in one_agent:
         spec = gymnasium.spec(f"crop_marl/{n}-v0")
         assert spec.max_episode_steps == get_spec(n).max_steps
@@ -210,6 +211,11 @@ def test_gym_truncation_at_max_steps_and_info():
         assert rew == -1 and not term
         assert trunc == (t == 200)
     assert info["TimeLimit.truncated"] is True
+    # a shorter max_steps through gymnasium.make is the env's own limit
+    env = gymnasium.make("crop_marl/HoleyGrid-v0", max_steps=7)
+    env.reset(seed=0)
+    ends = [env.step(UP)[3] for _ in range(7)]
+    assert ends == [False] * 6 + [True]
 
 
 def test_max_steps_option_and_goal_on_the_last_step():
@@ -316,7 +322,11 @@ def test_many_step_same_seed_determinism(name, options):
     assert _same(a, b)
     # and a different seed gives a different run where the env has anything random to draw
     c = _run(crop_marl.parallel_env(name, **options), 8, 600, 1, reset_seeds=[4, None, 6])
-    if name in ("Mazes7", "Mazes11") or options.get("random_start") or options["observation"] == "rad":
+    if (
+        name in ("Mazes7", "Mazes11")
+        or options.get("random_start")
+        or options["observation"] == "rad"
+    ):
         assert not _same(a, c)
 
 
@@ -342,12 +352,36 @@ def test_pickle_round_trip_of_a_parallel_env():
     for _ in range(5):
         env.step({a: RIGHT for a in env.agents})
     mid = pickle.loads(pickle.dumps(env))
-    fresh = pickle.loads(pickle.dumps(crop_marl.parallel_env("Mazes7", observation="rad", random_start=True)))
+    fresh = pickle.loads(
+        pickle.dumps(crop_marl.parallel_env("Mazes7", observation="rad", random_start=True))
+    )
     deep = copy.deepcopy(env)
     for other in (mid, fresh, deep):
         assert other.possible_agents == env.possible_agents
         assert other.observation_space("agent_0") == env.observation_space("agent_0")
         assert _same(_run(other, 11, 300, 2), _run(env, 11, 300, 2))
+
+
+def test_pickle_round_trip_of_a_custom_layout_env(room_spec):
+    env = crop_marl.parallel_env(room_spec, n_agents=3, observation=crop_marl.Rad(seed=1))
+    env.reset(seed=0)
+    copy_ = pickle.loads(pickle.dumps(env))
+    assert copy_.core.spec == room_spec
+    assert _same(_run(copy_, 5, 200, 9), _run(env, 5, 200, 9))
+
+
+def test_pickled_gym_env_continues_mid_episode():
+    env = gymnasium.make("crop_marl/Mazes9-v0", observation="rad", random_start=True).unwrapped
+    env.reset(seed=4)
+    env.step(RIGHT)
+    twin = pickle.loads(pickle.dumps(env))
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        a = int(rng.integers(4))
+        x, y = env.step(a), twin.step(a)
+        assert _same(x, y)
+        if x[2] or x[3]:
+            assert _same(env.reset(), twin.reset())
 
 
 def test_pickle_round_trip_of_a_multi_agent_env():
@@ -383,11 +417,24 @@ def test_pool_draws_follow_the_reset_seed():
 
 def test_pool_draws_ignore_global_random_state():
     env = crop_marl.parallel_env("Mazes9")
-    np.random.seed(0)
+    # the legacy global state is touched on purpose: the env must not read it
+    np.random.seed(0)  # noqa: NPY002
     a = _draws(env, 4)
-    np.random.seed(1)
-    np.random.random(100)
+    np.random.seed(1)  # noqa: NPY002
+    np.random.random(100)  # noqa: NPY002
     assert _draws(env, 4) == a
+
+
+def test_pool_draw_is_the_first_draw_of_the_seeded_generator():
+    layouts = get_spec("Mazes7").layouts
+    genv = gymnasium.make("crop_marl/Mazes7-v0").unwrapped
+    penv = crop_marl.parallel_env("Mazes7")
+    for seed in range(10):
+        expected = int(gymnasium.utils.seeding.np_random(seed)[0].integers(len(layouts)))
+        genv.reset(seed=seed)
+        penv.reset(seed=seed)
+        assert genv.core.layout is layouts[expected]
+        assert penv.core.layout is layouts[expected]
 
 
 def test_layout_index_option_picks_the_map():
@@ -525,15 +572,18 @@ def test_too_many_agents_for_a_small_layout():
         crop_marl.parallel_env(spec, n_agents=3)
 
 
-@pytest.mark.parametrize("bad", [5, -1, "up", 1.0, None])
+@pytest.mark.parametrize("bad", [5, -1, "up", 1.0, None, np.array([1]), np.array(1.0), np.int64(4)])
 def test_invalid_actions(bad):
     env = crop_marl.parallel_env("HoleyGrid_2a")
     env.reset(seed=0)
-    with pytest.raises(ValueError, match=r"action for agent_0 must be an integer in 0\.\.3, got"):
+    value = re.escape(repr(bad))
+    with pytest.raises(ValueError, match=r"action for agent_0 must be an integer in 0\.\.3, got "):
+        env.step({"agent_0": bad, "agent_1": 0})
+    with pytest.raises(ValueError, match=value):
         env.step({"agent_0": bad, "agent_1": 0})
     genv = crop_marl.GridEnv("HoleyGrid")
     genv.reset(seed=0)
-    with pytest.raises(ValueError, match=r"action must be an integer in 0\.\.3, got " + repr(bad)):
+    with pytest.raises(ValueError, match=r"action must be an integer in 0\.\.3, got " + value):
         genv.step(bad)
 
 
@@ -544,11 +594,20 @@ def test_missing_agent_in_the_action_dict():
         env.step({"agent_0": 0})
 
 
-def test_numpy_integer_actions_are_accepted():
+@pytest.mark.parametrize(
+    "good", [np.int64(2), np.int8(2), np.array(2), np.array(2, dtype=np.int32)]
+)
+def test_numpy_integer_actions_are_accepted(good):
+    # Discrete(4) contains all of these; np.array(2) is what SB3's model.predict(obs) returns
+    assert gymnasium.spaces.Discrete(4).contains(good)
     env = crop_marl.parallel_env("HoleyGrid")
     env.reset(seed=0)
-    _, rew, *_ = env.step({"agent_0": np.int64(2)})
-    assert rew == {"agent_0": -1}
+    _, rew, *_ = env.step({"agent_0": good})
+    assert rew == {"agent_0": -1} and env.core.world.positions == [(2, 1)]
+    genv = gymnasium.make("crop_marl/HoleyGrid-v0")
+    genv.reset(seed=0)
+    _, rew, *_ = genv.step(good)
+    assert rew == -1 and genv.unwrapped.core.world.positions == [(2, 1)]
 
 
 def test_stepping_a_finished_env_asks_for_reset():
@@ -618,9 +677,11 @@ def test_ansi_shows_the_map():
     assert lines[1] == "#0 HHH G#" and lines[2] == "#1      #"
     genv = gymnasium.make("crop_marl/Maze7-v0", render_mode="ansi")
     genv.reset(seed=0)
-    assert genv.render() == "\n".join(
-        ["#######", "#    G#", "# ### #", "# #   #", "### # #", "#A  # #", "#######"]
-    ) + "\n"
+    assert (
+        genv.render()
+        == "\n".join(["#######", "#    G#", "# ### #", "# #   #", "### # #", "#A  # #", "#######"])
+        + "\n"
+    )
 
 
 def test_render_none_without_a_mode():

@@ -25,7 +25,8 @@ HOLEY = "\n".join(DESIGN_LAYOUTS["HoleyGrid"])
 
 
 def test_cell_codes_and_actions_match_the_design_table():
-    assert (grid.WALL, grid.FIELD, grid.AGENT, grid.GOAL, grid.HOLE, grid.OTHER) == (0, 1, 2, 3, 4, 5)
+    codes = (grid.WALL, grid.FIELD, grid.AGENT, grid.GOAL, grid.HOLE, grid.OTHER)
+    assert codes == (0, 1, 2, 3, 4, 5)
     np.testing.assert_array_equal(grid.ACTIONS, [(-1, 0), (0, 1), (1, 0), (0, -1)])
     assert grid.ACTION_NAMES == ("up", "right", "down", "left")
     assert (grid.STEP_REWARD, grid.GOAL_REWARD, grid.HOLE_REWARD) == (-1, 50, -50)
@@ -119,7 +120,9 @@ def test_extra_starts_fill_column_one_then_the_next():
 
 
 @pytest.mark.parametrize("n", [2, 4])
-@pytest.mark.parametrize("base", ["HoleyGrid", "HoleyGridShift", "HoleyGridShift2", "HoleyGridTarget"])
+@pytest.mark.parametrize(
+    "base", ["HoleyGrid", "HoleyGridShift", "HoleyGridShift2", "HoleyGridTarget"]
+)
 def test_multi_agent_layout_files_add_starts_on_column_one(base, n):
     single = get_spec(base).layouts[0]
     multi = get_spec(f"{base}_{n}a").layouts[0]
@@ -191,9 +194,12 @@ def test_goal_behind_holes_is_unreachable(tmp_path):
 
 def test_absurdly_large_layout(tmp_path):
     side = grid.MAX_SIDE + 1
-    rows = ["#" * side] + ["#A" + " " * (side - 4) + "G#"] + ["#" + " " * (side - 2) + "#"] * (
-        side - 3
-    ) + ["#" * side]
+    rows = (
+        ["#" * side]
+        + ["#A" + " " * (side - 4) + "G#"]
+        + ["#" + " " * (side - 2) + "#"] * (side - 3)
+        + ["#" * side]
+    )
     _raises(_write(tmp_path, "\n".join(rows)), rf": layout is {side}x{side}; at most 101x101")
     # the largest allowed side is accepted
     ok = ["#" * 101, "#A" + " " * 97 + "G#", "#" * 101]

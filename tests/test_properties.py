@@ -6,7 +6,6 @@ from __future__ import annotations
 from collections import deque
 
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -21,13 +20,10 @@ from crop_marl.crop import (
     object_offsets,
     radius,
 )
-from crop_marl.grid import AGENT, FIELD, GOAL, HOLE, LayoutError, OTHER, WALL, parse_layout
+from crop_marl.grid import AGENT, FIELD, GOAL, HOLE, OTHER, WALL, LayoutError, parse_layout
 from crop_marl.registry import EnvSpec
 
-SETTINGS = settings(
-    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow]
-)
-pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
+SETTINGS = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 OBS_SPECS = [
     "full",
@@ -52,10 +48,10 @@ def _reachable_from_goals(grid):
         r, c = queue.popleft()
         for dr, dc in ((-1, 0), (0, 1), (1, 0), (0, -1)):
             nxt = (r + dr, c + dc)
-            if 0 <= nxt[0] < rows and 0 <= nxt[1] < cols and nxt not in seen:
-                if grid[nxt] == FIELD:
-                    seen.add(nxt)
-                    queue.append(nxt)
+            inside = 0 <= nxt[0] < rows and 0 <= nxt[1] < cols
+            if inside and nxt not in seen and grid[nxt] == FIELD:
+                seen.add(nxt)
+                queue.append(nxt)
     return sorted(c for c in seen if grid[c] == FIELD)
 
 
@@ -105,9 +101,9 @@ def test_constructed_layouts_are_accepted_and_round_trip(case):
 
 @SETTINGS
 @given(
-    st.lists(
-        st.text(alphabet="#  AGHx.", min_size=0, max_size=8), min_size=0, max_size=7
-    ).map("\n".join)
+    st.lists(st.text(alphabet="#  AGHx.", min_size=0, max_size=8), min_size=0, max_size=7).map(
+        "\n".join
+    )
 )
 def test_any_text_is_accepted_or_rejected_with_a_layout_error(text):
     try:
@@ -157,7 +153,7 @@ def test_random_play_keeps_the_rules(case, obs, max_steps, actions, seed):
             assert grid[cell] != WALL
             assert (grid[cell] in (GOAL, HOLE)) != world.alive[i]
         if n > 1 or obs == "full":
-            for i, agent in enumerate(env.possible_agents):
+            for i in range(n):
                 full = world.full_observation(i)
                 assert full[world.positions[i]] == AGENT and (full == AGENT).sum() == 1
                 assert (full == OTHER).sum() == len(living) - world.alive[i]
@@ -258,6 +254,7 @@ def test_every_observation_type_lies_in_its_space_at_any_position(case, obs, dat
     assert space.contains(observations["agent_0"])
     typ = make_observation(obs)
     if typ.size_independent:
-        assert space.shape == make_observation(obs).for_env(env.core.features).space(
-            full_space((50, 50))
-        ).shape
+        assert (
+            space.shape
+            == make_observation(obs).for_env(env.core.features).space(full_space((50, 50))).shape
+        )
