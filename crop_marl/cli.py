@@ -25,9 +25,12 @@ def _observation(text: str) -> Any:
 
 def _positive(text: str) -> int:
     try:
-        value = int(float(text))
+        value = float(text.replace("_", ""))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1 or value != int(value):  # 2e5 is fine, 1.5 is not
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    value = int(value)
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
     return value
@@ -92,8 +95,14 @@ def _config_from_args(args: argparse.Namespace):
 
     stop = None
     if args.stop is not None:
-        stop = get_spec(args.env).threshold if args.stop == "env" else float(args.stop)
-    hyper = json.loads(args.hyperparams) if args.hyperparams else {}
+        try:
+            stop = get_spec(args.env).threshold if args.stop == "env" else float(args.stop)
+        except ValueError:
+            raise ValueError(f"--stop takes a return to stop at, or no value, got {args.stop!r}") from None
+    try:
+        hyper = json.loads(args.hyperparams) if args.hyperparams else {}
+    except json.JSONDecodeError as err:
+        raise ValueError(f"--hyperparams is not valid JSON ({err}): {args.hyperparams!r}") from None
     return RunConfig(
         env=args.env,
         observation=args.observation or "full",
@@ -129,7 +138,8 @@ def print_summary(summary: dict[str, Any], run_dir: Path) -> None:
         f"steps {summary['steps']:,}  wall {summary['wall_seconds']:.1f}s  "
         f"train {summary['train_steps_per_second']:.0f} steps/s  "
         f"evaluation {summary['eval_share']:.1%} of wall time  "
-        f"steps to {summary['threshold']:g}: {summary['steps_to_threshold']}"
+        f"steps to {summary['threshold']:g}: "
+        + ("never" if summary["steps_to_threshold"] is None else f"{summary['steps_to_threshold']:,.0f}")
     )
     for label, reason in summary.get("skipped_eval_envs", {}).items():
         console.print(f"[yellow]not evaluated on {label}[/]: {reason}")

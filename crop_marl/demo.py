@@ -42,7 +42,7 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200_000) -> list[dict]:
     for title, summary, shift in rows:
         table.add_row(
             title,
-            f"{summary['steps_to_threshold']:,.0f}",
+            "never" if summary["steps_to_threshold"] is None else f"{summary['steps_to_threshold']:,.0f}",
             f"{summary['final']['validation/return']:.0f}",
             f"{shift.mean_return:.0f}",
             "yes" if shift.success_rate == 1 else "no",

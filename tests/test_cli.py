@@ -1,0 +1,209 @@
+"""The ``crop-marl`` command line: help, clear errors for bad input, and each command for real."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import torch
+
+from crop_marl.cli import build_parser, main
+from crop_marl.train import is_finished
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread() -> Iterator[None]:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(autouse=True)
+def _wide_console(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("COLUMNS", "200")  # rich tables: no wrapped cells in captured output
+
+
+def run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    """(exit code, stdout, stderr) of ``crop-marl argv``, argparse's own exits included."""
+    try:
+        code = main(argv)
+    except SystemExit as exit_:
+        code = exit_.code if isinstance(exit_.code, int) else 1
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def table_rows(out: str) -> dict[str, list[str]]:
+    """The body rows of a rich table: first cell -> the other cells."""
+    rows = {}
+    for line in out.splitlines():
+        cells = [c.strip() for c in line.split("│")[1:-1]]
+        if cells:
+            rows[cells[0]] = cells[1:]
+    return rows
+
+
+def subcommands() -> list[str]:
+    parser = build_parser()
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return sorted(action.choices)
+
+
+def test_console_script_help() -> None:
+    script = Path(sys.executable).with_name("crop-marl")
+    done = subprocess.run([str(script), "--help"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    for command in ("envs", "render", "train", "evaluate", "demo"):
+        assert command in done.stdout
+
+
+@pytest.mark.parametrize("command", subcommands())
+def test_every_subcommand_has_help(command: str, capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run([command, "--help"], capsys)
+    assert code == 0 and f"crop-marl {command}" in out
+
+
+def test_no_command_is_an_error(capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run([], capsys)
+    assert code == 2 and "COMMAND" in err
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["train", "--env", "Nope"], "unknown environment 'Nope'"),
+        (["render", "Nope", "--out", "x.png"], "unknown environment 'Nope'"),
+        (["train", "--observation", "radius:rho=-1"], "argument --observation: rho must be"),
+        (["train", "--observation", "nosuch"], "argument --observation: unknown observation type"),
+        (["render", "HoleyGrid", "--out", "x.png", "--observation", "nosuch"], "--observation"),
+        (["train", "--steps", "0"], "argument --steps: expected a positive integer, got '0'"),
+        (["train", "--steps", "many"], "argument --steps: expected a positive integer"),
+        (["train", "--n-envs", "-2"], "argument --n-envs: expected a positive integer"),
+        (["train", "--algo", "dqn"], "argument --algo: invalid choice: 'dqn'"),
+        (["train", "--eval-env", "HoleyGrid:foo=1"], "eval env 'HoleyGrid:foo=1'"),
+        (["train", "--eval-env", "HoleyGrid:n_agents=x"], "options are n_agents=N"),
+        (["train", "--eval-env", "Nope"], "unknown environment 'Nope'"),
+        (["evaluate", "no/such/run", "--env", "HoleyGrid"], "is not a finished run"),
+        (["evaluate", "no/such/run"], "the following arguments are required: --env"),
+    ],
+)
+def test_bad_input_exits_2_naming_the_problem(
+    argv: list[str],
+    message: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.chdir(tmp_path)  # nothing may be written; if it is, it lands here
+    code, _, err = run(argv, capsys)
+    assert code == 2, err
+    assert message in err
+    assert "Traceback" not in err
+    assert not list(tmp_path.iterdir())
+
+
+def test_envs_lists_the_registry(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run(["envs"], capsys)
+    assert code == 0
+    for name in ("HoleyGrid", "HoleyGridShift", "Maze7", "Mazes7"):
+        assert name in out
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["HoleyGrid"],
+        ["HoleyGrid", "--observation", "radius"],
+        ["Mazes7"],
+        ["HoleyGrid_2a", "--observation", "object", "--ansi"],
+    ],
+    ids=["holey", "radius", "pool", "two-agents-object"],
+)
+def test_render_writes_a_png(
+    argv: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "pictures" / "x.png"
+    code, stdout, err = run(["render", *argv, "--out", str(out)], capsys)
+    assert code == 0, err
+    assert out.read_bytes().startswith(PNG) and "wrote" in stdout
+
+
+def test_train_then_evaluate(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = [
+        "train",
+        "--env",
+        "HoleyGrid",
+        "--observation",
+        "radius",
+        "--steps",
+        "2048",
+        "--eval-every",
+        "1024",
+        "--n-envs",
+        "2",
+        "--out",
+        str(tmp_path),
+        "--no-progress",
+    ]
+    code, out, err = run(argv, capsys)
+    assert code == 0, err
+    run_dir = tmp_path / "HoleyGrid__radius-ppo__s0"
+    assert is_finished(run_dir)
+    assert {p.name for p in run_dir.iterdir()} >= {"config.json", "metrics.csv", "model.zip"}
+    for label in ("validation", "HoleyGridShift", "HoleyGridTarget"):
+        assert label in out
+
+    # a second call finds the run finished and leaves it alone
+    done = (run_dir / "done").read_text()
+    code, out, _ = run(argv, capsys)
+    assert code == 0 and (run_dir / "done").read_text() == done
+
+    code, out, err = run(
+        ["evaluate", str(run_dir), "--env", "HoleyGridShift", "--env", "HoleyGrid:n_agents=2"],
+        capsys,
+    )
+    assert code == 0, err
+    rows = table_rows(out)
+    assert rows["HoleyGridShift"][0] == "1"  # the holey protocol: one greedy episode
+    assert len(rows["HoleyGrid:n_agents=2"][2].split()) == 2  # a return per agent
+    assert len(rows["HoleyGridShift"][2].split()) == 1
+
+    # Radius is size-independent: the run plays Maze11 too, here 3 of its episodes
+    code, out, err = run(["evaluate", str(run_dir), "--env", "Maze11", "--episodes", "3"], capsys)
+    assert code == 0, err
+    assert table_rows(out)["Maze11"][0] == "3"
+
+
+def test_evaluate_a_full_run_on_another_size_is_a_clear_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = [
+        "train",
+        "--observation",
+        "full",
+        "--steps",
+        "64",
+        "--eval-every",
+        "64",
+        "--n-envs",
+        "1",
+        "--hyperparams",
+        '{"n_steps": 64}',
+        "--eval-env",
+        "HoleyGridShift",
+        "--out",
+        str(tmp_path / "full"),
+        "--exact-out",
+        "--no-progress",
+    ]
+    code, _, err = run(argv, capsys)
+    assert code == 0, err
+    code, _, err = run(["evaluate", str(tmp_path / "full"), "--env", "Maze11"], capsys)
+    assert code == 2 and "observation shape (11, 11) != the policy's (7, 9)" in err
