@@ -14,6 +14,7 @@ inside this project — so a seed reproduces the same augmentations.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any, ClassVar
 
 import numpy as np
@@ -39,6 +40,18 @@ def rad_sizes(
     return crop_size, cut  # type: ignore[return-value]
 
 
+@lru_cache(maxsize=256)
+def _plan(
+    shape: tuple[int, int], crop: float, cutout: tuple[float, float]
+) -> tuple[int, int, int, int, int, int, NDArray[np.int8]]:
+    """(crop_rows, crop_cols, cut_rows_min, cut_rows_choices, cut_cols_min, cut_cols_choices,
+    an all-FILL grid to copy)."""
+    (ch, cw), ((h0, h1), (w0, w1)) = rad_sizes(shape, crop, cutout)
+    blank = np.full(shape, FILL, dtype=OBS_DTYPE)
+    blank.setflags(write=False)
+    return ch, cw, h0, h1 - h0 + 1, w0, w1 - w0 + 1, blank
+
+
 def rad(
     full_obs: NDArray[Any],
     rng: np.random.Generator,
@@ -47,18 +60,18 @@ def rad(
 ) -> NDArray[np.int8]:
     """One random crop + translate + cutout of ``full_obs``; same shape, −1 where nothing is seen."""
     rows, cols = full_obs.shape
-    (ch, cw), ((h0, h1), (w0, w1)) = rad_sizes((rows, cols), crop, cutout)
-    # One call for all six uniform draws: rng.integers with array bounds costs ~10x more here.
-    u = rng.random(6)
-    i, j = int(u[0] * (rows - ch + 1)), int(u[1] * (cols - cw + 1))
-    y0, x0 = int(u[2] * (rows - ch + 1)), int(u[3] * (cols - cw + 1))
-    h, w = h0 + int(u[4] * (h1 - h0 + 1)), w0 + int(u[5] * (w1 - w0 + 1))
-    out = np.full((rows, cols), FILL, dtype=OBS_DTYPE)
+    ch, cw, h0, hn, w0, wn, blank = _plan((rows, cols), crop, tuple(cutout))
+    # All eight uniform draws in one call (the same numbers as separate calls, in order): the
+    # call, not the numbers, is what costs here; rng.integers with array bounds costs ~10x more.
+    u0, u1, u2, u3, u4, u5, v0, v1 = rng.random(8).tolist()
+    i, j = int(u0 * (rows - ch + 1)), int(u1 * (cols - cw + 1))
+    y0, x0 = int(u2 * (rows - ch + 1)), int(u3 * (cols - cw + 1))
+    h, w = h0 + int(u4 * hn), w0 + int(u5 * wn)
+    out = blank.copy()
     out[y0 : y0 + ch, x0 : x0 + cw] = full_obs[i : i + ch, j : j + cw]
-    # the cutout's place is drawn after its size, uniformly over the cells it fits
-    v = rng.random(2)
-    y, x = int(v[0] * (rows - h + 1)), int(v[1] * (cols - w + 1))
-    out[y : y + h, x : x + w] = FILL
+    if h and w:  # the cutout's place comes after its size, uniformly over the cells it fits
+        y, x = int(v0 * (rows - h + 1)), int(v1 * (cols - w + 1))
+        out[y : y + h, x : x + w] = FILL
     return out
 
 

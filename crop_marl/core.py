@@ -89,6 +89,12 @@ class GridCore:
         self.observation_space: Box = self.observation.space(self.full_space)
         self.world = GridWorld(self.n_agents, self.max_steps)
         self.layout = self.layouts[0]
+        # One agent's full observation is its layout with the agent drawn in, so a deterministic
+        # observation is a function of (layout, cell): computed once per cell and then copied.
+        self._memoize = self.n_agents == 1 and not self.observation.stochastic
+        self._memos: dict[int, tuple[NDArray[np.int8], dict[tuple[int, int], NDArray[Any]]]] = {}
+        self._memo_base: NDArray[np.int8] | None = None
+        self._memo: dict[tuple[int, int], NDArray[Any]] = {}
 
     def reset(self, rng: np.random.Generator, options: dict[str, Any] | None = None) -> None:
         """Draw a layout (from a pool) and start cells, and start a new episode.
@@ -130,10 +136,28 @@ class GridCore:
     def observe(self, i: int, rng: np.random.Generator) -> NDArray[Any]:
         """Agent ``i``'s observation of the current state."""
         world = self.world
+        if self._memoize:
+            if world.base is not self._memo_base:
+                self._switch_memo(world.base)
+            pos = world.positions[0]
+            obs = self._memo.get(pos)
+            if obs is None:
+                # a copy: an observation function may return a view of the canvas it was given
+                obs = self._memo[pos] = np.array(self.observation.observe(world.canvas, pos, rng))
+            return obs.copy()
+        if world.single:  # the canvas already shows the agent as itself
+            return self.observation.observe(world.canvas, world.positions[0], rng)
         view = world.view(i)
         obs = self.observation.observe(view, world.positions[i], rng)
         world.unview(i)
         return obs
+
+    def _switch_memo(self, base: NDArray[np.int8]) -> None:
+        # keyed by id, holding the grid so its id stays taken; bounded by the pool's size
+        entry = self._memos.get(id(base))
+        if entry is None:
+            entry = self._memos[id(base)] = (base, {})
+        self._memo_base, self._memo = entry
 
     def info(self, i: int, terminated: bool, truncated: bool) -> dict[str, Any]:
         event = self.world.events[i]

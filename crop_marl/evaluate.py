@@ -5,8 +5,10 @@ here every episode is one env (all its agents), episodes run side by side in as 
 as needed, and the observations of every agent still acting in any of them go through the policy
 in one batch. 100 stochastic maze episodes thus cost at most ``max_steps`` policy calls.
 
-Episode ``e`` of an evaluation is reset with seed ``seed + e``, so an evaluation is reproducible
-and every evaluation point of a run sees the same draws.
+Episode ``e`` of an evaluation is reset with seed ``seed + e``, and sampled actions are drawn from
+torch's generator seeded with ``seed`` (its state restored afterwards, so evaluating never shifts
+a training run's own draws): an evaluation is reproducible and every evaluation point of a run
+sees the same draws.
 """
 
 from __future__ import annotations
@@ -114,6 +116,21 @@ def run_episodes(
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if options is not None and len(options) != episodes:
         raise ValueError(f"options has {len(options)} entries for {episodes} episodes")
+    import torch  # SB3 samples actions from torch's global generator
+
+    with torch.random.fork_rng(devices=[]):
+        torch.random.default_generator.manual_seed(seed)
+        return _play(policy, env_options, episodes, deterministic, seed, options)
+
+
+def _play(
+    policy: Policy,
+    env_options: dict[str, Any],
+    episodes: int,
+    deterministic: bool,
+    seed: int,
+    options: list[dict[str, Any]] | None,
+) -> EvalResult:
     first = GridParallelEnv(**env_options)
     n_agents = first.core.n_agents
     copies = [first] + [GridParallelEnv(**env_options) for _ in range(min(episodes, MAX_PARALLEL) - 1)]

@@ -66,7 +66,7 @@ class GridEnv(gymnasium.Env):
         rewards, terms, truncated = core.world.step((int(a),))
         terminated = terms[0]
         self._finished = terminated or truncated
-        obs = core.observe(0, self.np_random)
+        obs = core.observe(0, self._np_random)  # set by reset(); the property costs ~4% here
         return obs, rewards[0], terminated, truncated, core.info(0, terminated, truncated)
 
     def render(self) -> str | np.ndarray | None:

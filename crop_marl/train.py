@@ -37,7 +37,7 @@ from .crop import Composed, ObservationType, make_observation
 from .evaluate import EvalResult, run_episodes, sb3_policy
 from .parallel_env import GridParallelEnv
 from .registry import get_spec
-from .vec import make_vec_env
+from .vec import BACKENDS, make_vec_env
 
 ALGOS = ("ppo", "a2c")
 EVAL_SEED = 1_000_003
@@ -107,6 +107,8 @@ class RunConfig:
         rad_eval_augment: evaluate RAD runs on augmented observations (the paper's code does).
         hyperparams: keyword overrides for the SB3 algorithm.
         threads: torch threads (1 is fastest for these small networks).
+        vec: vector-env backend, ``"supersuit"`` (the reference stack) or ``"native"`` (same
+            results, faster); see :func:`crop_marl.vec.make_vec_env`.
     """
 
     env: str = "HoleyGrid"
@@ -126,6 +128,7 @@ class RunConfig:
     rad_eval_augment: bool = True
     hyperparams: dict[str, Any] = field(default_factory=dict)
     threads: int = 1
+    vec: str = "supersuit"
 
     def validate(self) -> None:
         """Raises ValueError naming the first bad field."""
@@ -135,6 +138,17 @@ class RunConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if self.vec not in BACKENDS:
+            raise ValueError(f"vec must be one of {BACKENDS}, got {self.vec!r}")
+        if not isinstance(self.hyperparams, dict):
+            raise ValueError(f"hyperparams must be a mapping, got {self.hyperparams!r}")
+        accepted = _algo_parameters(self.algo)
+        unknown = sorted(set(self.hyperparams) - accepted)
+        if unknown:
+            raise ValueError(
+                f"hyperparams {unknown} are not {self.algo.upper()} arguments; "
+                f"known: {', '.join(sorted(accepted))}"
+            )
         if self.eval_episodes is not None and self.eval_episodes < 1:
             raise ValueError(f"eval_episodes must be >= 1, got {self.eval_episodes!r}")
         make_observation(self.observation)
@@ -194,6 +208,16 @@ class RunConfig:
         if unknown:
             raise ValueError(f"unknown run config keys {sorted(unknown)}; known: {sorted(known)}")
         return cls(**data)
+
+
+def _algo_parameters(algo: str) -> set[str]:
+    """The keyword arguments an SB3 algorithm takes, less those a run sets itself."""
+    import inspect
+
+    from stable_baselines3 import A2C, PPO
+
+    cls = {"ppo": PPO, "a2c": A2C}[algo]
+    return set(inspect.signature(cls.__init__).parameters) - {"self", "policy", "env", "seed", "device", "verbose", "_init_setup_model"}
 
 
 def _obs_label(obs: ObservationType) -> str:
@@ -347,12 +371,12 @@ class ProtocolEval(BaseCallback):
             self._file.close()
 
 
-def steps_to_threshold(rows: list[dict[str, float]], key: str, threshold: float) -> float:
-    """First evaluation step at which ``key`` reached ``threshold`` (NaN if never)."""
+def steps_to_threshold(rows: list[dict[str, float]], key: str, threshold: float) -> float | None:
+    """First evaluation step at which ``key`` reached ``threshold`` (None if never)."""
     for row in rows:
         if row.get(key, -math.inf) >= threshold:
             return row["steps"]
-    return math.nan
+    return None
 
 
 def train(config: RunConfig, run_dir: str | Path, progress_bar: bool = False, force: bool = False) -> dict[str, Any]:
@@ -391,7 +415,7 @@ def train(config: RunConfig, run_dir: str | Path, progress_bar: bool = False, fo
         ),
     )
     torch.set_num_threads(config.threads)
-    venv = make_vec_env(config.env_options(), config.n_envs, config.seed)
+    venv = make_vec_env(config.env_options(), config.n_envs, config.seed, backend=config.vec)
     algo = {"ppo": PPO, "a2c": A2C}[config.algo]
     model = algo("MlpPolicy", venv, seed=config.seed, device="cpu", verbose=0, **config.hyperparams)
     model.set_logger(configure(str(run_dir / "tb"), ["tensorboard"]))

@@ -16,6 +16,11 @@ PettingZoo 1.27) gets something wrong; each has a test that fails without it (te
   one random state, and which folds truncation into ``dones`` without ``TimeLimit.truncated``
   (so PPO never bootstraps at the step limit).
 - :class:`TeamMonitor` replaces VecMonitor, which counts one episode per agent slot.
+
+``make_vec_env(..., backend="native")`` gives the same vector env without supersuit
+(:class:`crop_marl.fastvec.NativeVecEnv` under the same TeamMonitor): same slots, seeding,
+observations, rewards, dones and infos, at ~6x the step rate. supersuit stays the default and the
+reference that the native backend is tested against (tests/test_fastvec.py).
 """
 
 from __future__ import annotations
@@ -120,6 +125,12 @@ class TeamMonitor(VecMonitor):
             raise ValueError(f"{venv.num_envs} slots do not split into groups of {agents_per_env}")
         self.agents_per_env = agents_per_env
 
+    def reset(self, seed: int | None = None):
+        """SB3's reset; a ``seed`` (gymnasium's spelling) calls ``seed(seed)`` first."""
+        if seed is not None:
+            self.seed(seed)
+        return super().reset()
+
     def step_wait(self):
         obs, rewards, dones, infos = self.venv.step_wait()
         self.episode_returns += rewards
@@ -143,8 +154,16 @@ class TeamMonitor(VecMonitor):
         return obs, rewards, dones, new_infos
 
 
+BACKENDS = ("supersuit", "native")
+"""``supersuit``: the reference stack above. ``native``: :class:`crop_marl.fastvec.NativeVecEnv`,
+the same slots, seeding, dones and infos without supersuit, several times faster."""
+
+
 def make_vec_env(
-    env_options: dict[str, Any], n_envs: int = 4, seed: int | None = None
+    env_options: dict[str, Any],
+    n_envs: int = 4,
+    seed: int | None = None,
+    backend: str = "supersuit",
 ) -> TeamMonitor:
     """The SB3 vector env of ``n_envs`` copies of ``GridParallelEnv(**env_options)``.
 
@@ -152,9 +171,19 @@ def make_vec_env(
         env_options: keyword arguments of :class:`~crop_marl.parallel_env.GridParallelEnv`.
         n_envs: env copies; the vector env has ``n_envs · n_agents`` slots.
         seed: copy i is reset with ``seed + i`` at the first reset (SB3's ``seed()`` overrides).
+        backend: ``"supersuit"`` (the reference) or ``"native"`` (same results, faster).
     """
-    if not isinstance(n_envs, int) or n_envs < 1:
+    if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
         raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "native":
+        from .fastvec import NativeVecEnv
+
+        native = NativeVecEnv(env_options, n_envs)
+        if seed is not None:
+            native.seed(seed)
+        return TeamMonitor(native, agents_per_env=native.n_agents)
     par = GridParallelEnv(**env_options)
     venv = supersuit.pettingzoo_env_to_vec_env_v1(KeepEndedAgents(par))
     venv = supersuit.concat_vec_envs_v1(venv, n_envs, num_cpus=0, base_class="gymnasium")

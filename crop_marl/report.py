@@ -1,0 +1,572 @@
+"""Reproduction reports: learning curves, action heatmaps, tables and the paper's claims.
+
+``crop-marl report DIR [--out REPORTDIR]`` reads only the run directories under ``DIR`` (a sweep's
+``DIR/<experiment>/<run>``, or runs directly in ``DIR``) and writes into REPORTDIR (default
+``DIR/report``):
+
+- ``curves_<experiment>.png`` — Validation Return and the Evaluation Return on each evaluating env
+  against steps, one line per method: the mean over seeds with a 95% t-interval band (the paper's
+  Figures 3 and 5).
+- ``heatmaps_<experiment>.png`` — the greedy action in every free cell of the experiment's first
+  evaluating env, Full Observation vs Radius, first finished seed of each (the paper's Figure 4);
+  ``--heatmap RUN_DIR ...`` draws the given runs instead, on their training and evaluating envs.
+- ``report.md`` — the claims C1-C8 (:mod:`crop_marl.claims`), a table per experiment, the methods'
+  observation parameters, and IQM statistics when ``rliable`` is installed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .claims import ALL_METHODS, ClaimResult, check_all
+from .results import (
+    VALIDATION,
+    RunData,
+    group,
+    held_curves,
+    load_run,
+    load_runs,
+    mean_ci,
+    median_steps,
+    ret,
+    step_grid,
+)
+
+METHOD_STYLE: dict[str, tuple[str, str]] = {
+    "full-ppo": ("FO (PPO)", "#d62728"),
+    "radius-ppo": ("Radius CROP", "#1f4e99"),
+    "action-ppo": ("Action CROP", "#5fb4f0"),
+    "object-ppo": ("Object CROP", "#2ca02c"),
+    "rad-ppo": ("RAD (PPO)", "#e6b400"),
+    "full-a2c": ("FO (A2C)", "#ff7f0e"),
+}
+_EXTRA_COLOURS = ("#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#17becf", "#bcbd22")
+HEATMAP_METHODS = ("full-ppo", "radius-ppo")
+
+CURVE_CAPTION = (
+    "Mean over seeds (lines) with 95% t-intervals over seeds (bands); dotted: the env's solved "
+    "threshold (optimal − 2; a pool's mean). Each run's value at a step is its last evaluation at "
+    "or before it; "
+    "runs that stopped early (or evaluated at other steps) hold their last value up to the "
+    "experiment's last evaluation step ({last:,}), so the means stay defined."
+)
+
+
+def label(method: str) -> str:
+    return METHOD_STYLE.get(method, (method, ""))[0]
+
+
+def _colours(methods: Sequence[str]) -> dict[str, str]:
+    extra = iter(_EXTRA_COLOURS * 4)
+    return {m: METHOD_STYLE[m][1] if m in METHOD_STYLE else next(extra) for m in methods}
+
+
+def order_methods(methods: Sequence[str]) -> list[str]:
+    """The paper's methods in its order, then any others alphabetically."""
+    known = [m for m in ALL_METHODS if m in methods]
+    return known + sorted(m for m in methods if m not in ALL_METHODS)
+
+
+def eval_labels(methods: dict[str, list[RunData]]) -> list[str]:
+    labels: list[str] = []
+    for runs in methods.values():
+        for r in runs:
+            labels += [x for x in r.eval_labels if x not in labels]
+    return labels
+
+
+def env_threshold(name: str) -> float:
+    """The registry's solved bar for an eval label (``Maze7``, ``HoleyGrid@4a``); NaN if unknown."""
+    from .registry import get_spec
+
+    try:
+        return get_spec(name.split("@")[0]).threshold
+    except (ValueError, OSError):
+        return math.nan
+
+
+# -- figures ------------------------------------------------------------------------------------
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_curves(experiment: str, methods: dict[str, list[RunData]], path: Path) -> Path:
+    """The experiment's learning curves as one PNG (panels: Validation, then each eval env)."""
+    plt = _pyplot()
+    from matplotlib.ticker import FuncFormatter
+
+    names = order_methods(list(methods))
+    colours = _colours(names)
+    runs = [r for m in names for r in methods[m]]
+    last = step_grid(runs)[-1]
+    panels = [VALIDATION, *eval_labels(methods)]
+    env = runs[0].env
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.4), squeeze=False)
+    for ax, panel in zip(axes[0], panels, strict=True):
+        values = [r.metrics[ret(panel)] for r in runs if r.has(ret(panel))]
+        if values:  # the runs' own range: a 2-seed t-band must not squash the curves
+            low, high = min(float(v.min()) for v in values), max(float(v.max()) for v in values)
+            pad = max(5.0, 0.05 * (high - low))
+            ax.set_ylim(low - pad, high + pad)
+        for m in names:
+            # each method on its own evaluation steps (lines join them, as in the paper's plots),
+            # held to the experiment's last step
+            grid = np.union1d(step_grid(methods[m]), [last])
+            curves = held_curves(methods[m], ret(panel), grid)
+            curves = curves[~np.isnan(curves).all(axis=1)]
+            if not len(curves):
+                continue
+            mean, half = mean_ci(curves)
+            ax.plot(
+                grid,
+                mean,
+                color=colours[m],
+                lw=1.6,
+                label=f"{label(m)} (n={len(curves)})",
+                ls="-" if panel == VALIDATION else "--",
+            )
+            if len(curves) > 1:
+                ax.fill_between(grid, mean - half, mean + half, color=colours[m], alpha=0.18, lw=0)
+        threshold = runs[0].threshold if panel == VALIDATION else env_threshold(panel)
+        if math.isfinite(threshold):
+            ax.axhline(threshold, color="k", ls=":", lw=1)
+            low, high = ax.get_ylim()
+            ax.set_ylim(min(low, threshold - 5), max(high, threshold + 5))
+        title = (
+            f"Validation Return on {env}"
+            if panel == VALIDATION
+            else f"Evaluation Return on {panel}"
+        )
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("steps")
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k" if x else "0"))
+        ax.set_ylabel("return")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7, loc="best")
+    fig.suptitle(f"{experiment}: mean over seeds, 95% CI", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def heatmap_panels(
+    run: RunData, targets: str = "first"
+) -> tuple[list[tuple[str, dict[str, Any], Any]], list[str]]:
+    """Action-map panels of a finished run, and a note for each env it cannot act on.
+
+    Args:
+        targets: ``"first"`` — its first evaluating env; ``"all"`` — its training env and every
+            evaluating env.
+    """
+    from .evaluate import sb3_policy
+    from .heatmap import action_map
+    from .parallel_env import GridParallelEnv
+    from .train import _check_space
+    from .train import load_run as load_model
+
+    assert run.run_dir is not None
+    config, model = load_model(run.run_dir)
+    envs: list[tuple[str, dict[str, Any]]] = []
+    if targets == "all":
+        envs.append((f"{config.env} (training)", config.env_options()))
+    chosen = config.targets() if targets == "all" else config.targets()[:1]
+    envs += [(t.label, config.target_options(t)) for t in chosen]
+    policy = sb3_policy(model)
+    panels, notes = [], []
+    for name, options in envs:
+        space = GridParallelEnv(**options).core.observation_space
+        reason = _check_space(model.observation_space, space, name)
+        if reason:
+            notes.append(f"{run.run_dir.name} not drawn on {name}: {reason}")
+            continue
+        pool = GridParallelEnv(**options).core.spec.is_pool
+        title = f"{label(run.method)} s{run.seed} on {name}" + (" (layout 0)" if pool else "")
+        panels.append((title, options, action_map(policy, options, layout_index=0)))
+    return panels, notes
+
+
+def experiment_heatmaps(
+    experiment: str, methods: dict[str, list[RunData]], path: Path
+) -> tuple[Path | None, list[str]]:
+    """Full vs Radius (first finished seed of each) on the experiment's first evaluating env."""
+    from .heatmap import save_action_maps
+
+    panels, notes = [], []
+    for m in HEATMAP_METHODS:
+        runs = [r for r in methods.get(m, []) if r.finished]
+        if not runs:
+            notes.append(f"no finished {m} run in {experiment}: its heatmap is left out")
+            continue
+        p, n = heatmap_panels(runs[0], "first")
+        panels += p
+        notes += n
+    if not panels:
+        return None, notes
+    return save_action_maps(panels, path), notes
+
+
+# -- tables -------------------------------------------------------------------------------------
+
+
+def _pm(values: Sequence[float]) -> str:
+    values = [v for v in values if not math.isnan(v)]
+    if not values:
+        return "—"
+    mean, half = mean_ci(values)
+    return f"{mean:.1f}" if math.isnan(half) else f"{mean:.1f} ± {half:.1f}"
+
+
+def _steps(value: float) -> str:
+    """Steps for the table: ``—`` for never (and for no runs)."""
+    return "—" if not math.isfinite(value) else f"{value:,.0f}"
+
+
+def _pct(values: Sequence[float]) -> str:
+    values = [v for v in values if not math.isnan(v)]
+    return f"{100 * float(np.mean(values)):.0f}%" if values else "—"
+
+
+def experiment_table(
+    methods: dict[str, list[RunData]], unfinished: dict[str, list[RunData]]
+) -> list[str]:
+    """Markdown rows: one per method, final returns with 95% CIs, steps to threshold, success."""
+    labels = eval_labels(methods)
+    any_run = next(r for rs in methods.values() for r in rs)
+    threshold = any_run.threshold
+    head = ["Method", "Seeds", "Validation"] + [f"{x} Evaluation" for x in labels]
+    head += [
+        f"Steps to {threshold:.3g} (median)",
+        "Reached",
+        "Success: " + " / ".join(["val", *labels]),
+        "Wall (s/run)",
+    ]
+    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m in order_methods(list(methods)):
+        runs = methods[m]
+        seeds = str(len(runs))
+        others = unfinished.get(m, [])
+        if others:
+            failed = sum(r.error is not None for r in others)
+            seeds += f" (+{len(others)} unfinished" + (f", {failed} failed)" if failed else ")")
+        steps = [r.steps_to(threshold) for r in runs]
+        reached = sum(math.isfinite(s) for s in steps)
+        success = " / ".join(
+            _pct([r.final(f"{x}/success") for r in runs]) for x in [VALIDATION, *labels]
+        )
+        walls = [r.summary.get("wall_seconds", math.nan) for r in runs]
+        row = [f"{label(m)} (`{m}`)", seeds, _pm([r.final(ret(VALIDATION)) for r in runs])]
+        row += [_pm([r.final(ret(x)) for r in runs]) for x in labels]
+        row += [
+            _steps(median_steps(steps)),
+            f"{reached}/{len(runs)}",
+            success,
+            f"{np.nanmean(walls):.0f}" if not all(math.isnan(w) for w in walls) else "—",
+        ]
+        rows.append("| " + " | ".join(row) + " |")
+    return rows
+
+
+def claims_table(results: list[ClaimResult]) -> list[str]:
+    rows = [
+        "| Claim | The paper | Checked as | Paper's numbers | Measured | Verdict |",
+        "|---|---|---|---|---|---|",
+    ]
+    for c in results:
+        verdict = {"held": "**held**", "not held": "**not held**"}.get(c.status, c.status)
+        measured = c.measured
+        if c.status != "not run" and c.experiment:
+            measured = f"{c.experiment}: {measured}"
+        measured += "".join(f"; *{n}*" for n in c.notes)
+        cells = [f"**{c.id}** {c.setting}", c.paper, c.rule, c.paper_numbers, measured, verdict]
+        rows.append("| " + " | ".join(cells) + " |")
+    return rows
+
+
+def protocol_line(methods: dict[str, list[RunData]]) -> str:
+    runs = [r for rs in methods.values() for r in rs]
+    r0 = runs[0]
+    budgets = sorted({r.budget for r in runs})
+    stops = sorted({r.stop for r in runs if r.stop is not None})
+    cfg = r0.config
+    stop = (
+        f"stop at Validation ≥ {', '.join(f'{s:g}' for s in stops)}" if stops else "no early stop"
+    )
+    episodes = cfg.get("eval_episodes")
+    return (
+        f"Train on **{r0.env}**, evaluate on {', '.join(eval_labels(methods)) or '—'}; budget "
+        f"{' / '.join(f'{b:,}' for b in budgets)} steps, {stop}; "
+        f"{cfg.get('n_envs', '?')} env copies; "
+        f"evaluation every {cfg.get('eval_every', '?'):,} steps"
+        + (f", {episodes} episodes" if episodes else " (each env's protocol)")
+        + "."
+    )
+
+
+def methods_section(runs: list[RunData]) -> list[str]:
+    """What each method observed (Object's η, RAD's evaluation) and any hyperparameter overrides."""
+    lines = []
+    by_method: dict[str, list[RunData]] = {}
+    for r in runs:
+        by_method.setdefault(r.method, []).append(r)
+    for m in order_methods(list(by_method)):
+        rs = by_method[m]
+        obs = sorted({r.observation for r in rs})
+        text = f"- **{label(m)}** (`{m}`): {'; '.join(f'`{o}`' for o in obs)}"
+        etas = sorted({int(x) for o in obs for x in re.findall(r"object\(eta=(\d+)", o)})
+        if etas:
+            text += f" — Object η = {', '.join(map(str, etas))}"
+        if any(re.search(r"(^|\+)rad\(", o) for o in obs):
+            aug = sorted({r.rad_eval_augment for r in rs})
+            text += " — RAD evaluated on " + " and ".join(
+                "augmented observations (as the paper's code)" if a else "the plain grid"
+                for a in aug
+            )
+        hyper = sorted({repr(r.config.get("hyperparams") or {}) for r in rs})
+        if hyper != ["{}"]:
+            text += f" — hyperparameter overrides {', '.join(hyper)}"
+        else:
+            text += " — SB3 defaults"
+        lines.append(text)
+    return lines
+
+
+def rliable_section(grouped: dict[str, dict[str, list[RunData]]]) -> list[str]:
+    """IQM of final returns with 95% stratified-bootstrap CIs per method, when rliable is there."""
+    try:
+        from rliable import library as rly
+        from rliable import metrics
+    except ImportError:
+        return [
+            "*rliable is not installed: aggregate IQM statistics left out (`pip install rliable`).*"
+        ]
+    lines = [
+        "IQM of final returns over seeds, 95% stratified-bootstrap CIs (rliable, 2,000 reps).",
+        "",
+    ]
+    try:
+        for experiment, methods in grouped.items():
+            for panel in [VALIDATION, *eval_labels(methods)]:
+                scores = {
+                    m: np.array([[r.final(ret(panel))] for r in methods[m] if r.has(ret(panel))])
+                    for m in order_methods(list(methods))
+                }
+                scores = {m: s for m, s in scores.items() if len(s)}
+                if not scores:
+                    continue
+                points, cis = rly.get_interval_estimates(
+                    scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=2000
+                )
+                cells = ", ".join(
+                    f"{m} {float(points[m][0]):.1f} "
+                    f"[{float(cis[m][0][0]):.1f}, {float(cis[m][1][0]):.1f}]"
+                    for m in scores
+                )
+                lines.append(f"- {experiment}, {panel}: {cells}")
+    except Exception as err:  # an optional extra; a failure of it must not cost the report
+        lines.append(f"*rliable failed ({type(err).__name__}: {err}); statistics left out.*")
+    return lines
+
+
+# -- the report ---------------------------------------------------------------------------------
+
+
+def _experiment_order(root: Path, names: list[str]) -> list[str]:
+    """The sweep's spec order when ``root/spec.json`` is there, else alphabetical."""
+    import json
+
+    spec = root / "spec.json"
+    order: list[str] = []
+    if spec.is_file():
+        try:
+            order = [e["name"] for e in json.loads(spec.read_text())["experiments"]]
+        except (ValueError, KeyError, TypeError):
+            order = []
+    return [n for n in order if n in names] + sorted(n for n in names if n not in order)
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.+-]", "_", name)
+
+
+def build_report(
+    root: str | Path,
+    out: str | Path | None = None,
+    heatmap_runs: Sequence[str | Path] | None = None,
+    heatmaps: bool = True,
+) -> Path:
+    """Write the report of the runs under ``root`` into ``out`` (default ``root/report``).
+
+    Returns:
+        The path of report.md.
+
+    Raises:
+        FileNotFoundError: no run directories under ``root``, or a ``heatmap_runs`` entry that
+            is not a finished run.
+    """
+    from . import __version__
+
+    root = Path(root)
+    out = Path(out) if out is not None else root / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    runs, problems = load_runs(root)
+    finished = [r for r in runs if r.finished]
+    grouped = group(finished)
+    unfinished = group(r for r in runs if not r.finished)
+    results = check_all(finished)
+
+    md = [
+        "# CROP reproduction report",
+        "",
+        f"Runs in `{root}`: {len(runs)} ({len(finished)} finished, {len(runs) - len(finished)} "
+        f"not). Made {time.strftime('%Y-%m-%d %H:%M')} by crop-marl {__version__} from the run "
+        "directories alone (config.json, metrics.csv, summary.json, model.zip).",
+        "",
+        "## The paper's claims",
+        "",
+        "Each claim is checked on the finished runs by the rule in *Checked as* (thresholds are "
+        "named constants in `crop_marl/claims.py`). *Final* is the mean over seeds of each run's "
+        "last evaluation (for early-stopped runs, the evaluation at which they stopped); *steps "
+        "to 40* is the median over seeds of the first evaluation with Validation Return ≥ 40, "
+        "a run that never got there counting as never. A claim is *not run* when its experiment "
+        "or one of its methods has no finished run.",
+        "",
+        *claims_table(results),
+        "",
+    ]
+    notes: list[str] = []
+    for experiment in _experiment_order(root, list(grouped)):
+        methods = grouped[experiment]
+        exp_runs = [r for rs in methods.values() for r in rs]
+        last = int(max(r.last_step for r in exp_runs))
+        curves = plot_curves(experiment, methods, out / f"curves_{_safe(experiment)}.png")
+        md += [
+            f"## {experiment}",
+            "",
+            protocol_line(methods),
+            "",
+            f"![learning curves of {experiment}]({curves.name})",
+            "",
+            f"*Figure: {experiment} learning curves. " + CURVE_CAPTION.format(last=last) + "*",
+            "",
+            "Final returns: mean ± 95% t-interval over seeds. Steps to the threshold: median over "
+            "seeds (— when at least half of them never reached it); *Reached*: seeds that did. "
+            "Success: share of evaluation episodes that reached a goal at the last evaluation.",
+            "",
+            *experiment_table(methods, unfinished.get(experiment, {})),
+            "",
+        ]
+        if heatmaps and not heatmap_runs:
+            path, n = experiment_heatmaps(
+                experiment, methods, out / f"heatmaps_{_safe(experiment)}.png"
+            )
+            notes += n
+            if path is not None:
+                target = next(r for r in exp_runs).eval_labels[:1]
+                md += [
+                    f"![action heatmaps of {experiment}]({path.name})",
+                    "",
+                    f"*Figure: the greedy action of the final policy in every free cell of "
+                    f"{', '.join(target) or 'the evaluating env'} (one agent started there), Full "
+                    "Observation vs Radius CROP, first finished seed of each (the paper's "
+                    "Figure 4). Pools show their layout 0.*",
+                    "",
+                ]
+    if heatmaps and heatmap_runs:
+        from .heatmap import save_action_maps
+
+        md += ["## Action heatmaps", ""]
+        for run_dir in heatmap_runs:
+            run = load_run(run_dir)
+            if not run.finished:
+                raise FileNotFoundError(f"{run_dir} is not a finished run (no 'done' marker)")
+            panels, n = heatmap_panels(run, "all")
+            notes += n
+            if panels:
+                path = save_action_maps(panels, out / f"heatmap_{_safe(Path(run_dir).name)}.png")
+                md += [
+                    f"![action heatmaps of {Path(run_dir).name}]({path.name})",
+                    "",
+                    f"*Figure: greedy actions of `{run_dir}` on its training and evaluating envs.*",
+                    "",
+                ]
+    md += [
+        "## Methods",
+        "",
+        *methods_section(runs),
+        "",
+        "## Aggregate statistics",
+        "",
+        *rliable_section(grouped),
+        "",
+    ]
+    not_done = [r for r in runs if not r.finished]
+    if not_done or problems or notes:
+        md += ["## Notes", ""]
+        for r in not_done:
+            why = f"failed: {r.error}" if r.error else "unfinished (no `done`; a sweep reruns it)"
+            md.append(f"- `{r.experiment}/{r.run_dir.name if r.run_dir else r.method}`: {why}")
+        md += [f"- unreadable: {p}" for p in problems]
+        md += [f"- {n}" for n in notes]
+        md.append("")
+    path = out / "report.md"
+    path.write_text("\n".join(md), encoding="utf-8")
+    return path
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    path = build_report(
+        args.dir, args.out, heatmap_runs=args.heatmap, heatmaps=not args.no_heatmaps
+    )
+    console = Console()
+    console.print(f"wrote {path}")
+    for png in sorted(path.parent.glob("*.png")):
+        console.print(f"      {png}")
+    return 0
+
+
+def add_parser(subparsers: Any) -> None:
+    """Register ``crop-marl report`` (called by :mod:`crop_marl.cli`)."""
+    p = subparsers.add_parser(
+        "report",
+        help="learning curves, action heatmaps, tables and the paper's claims from run directories",
+        description=(
+            "Read the run directories under DIR (DIR/<experiment>/<run> as a sweep writes them, "
+            "or runs directly in DIR) and write report.md with its figures."
+        ),
+    )
+    p.add_argument("dir", help="sweep folder (or folder of run directories)")
+    p.add_argument("--out", default=None, help="report folder (default DIR/report)")
+    p.add_argument(
+        "--heatmap",
+        nargs="+",
+        default=None,
+        metavar="RUN_DIR",
+        help="draw these runs' action heatmaps (training and evaluating envs) instead "
+        "of each experiment's Full vs Radius",
+    )
+    p.add_argument(
+        "--no-heatmaps", action="store_true", help="skip the heatmaps (no model loading)"
+    )
+    p.set_defaults(func=cmd_report)
+
+
+__all__ = ["add_parser", "build_report", "plot_curves", "heatmap_panels"]

@@ -1,0 +1,315 @@
+"""Results of runs, read back from their directories, and the statistics reports draw from them.
+
+Everything here reads only what :func:`crop_marl.train.train` saved (config.json, metrics.csv,
+summary.json, the ``done`` marker, an ``error.txt`` a sweep left) and is pure numpy afterwards, so
+the claim checker and the tests can build :class:`RunData` tables of their own.
+
+Conventions:
+
+- A *final* value is a run's last evaluation row (for a run that stopped early, the one at which
+  it stopped).
+- *Held* curves: a run's value at step x is its last evaluation at or before x; after its last
+  evaluation it holds that value up to the experiment's last evaluation step, so means over seeds
+  stay defined when runs stop early or evaluate at other steps.
+- Confidence intervals are two-sided 95% Student-t intervals over seeds (none for one seed).
+- Steps to a threshold: the first evaluation step at which the Validation Return reached it;
+  ``inf`` for a run that never did, so a median over seeds is ``inf`` ("never") when at least half
+  of them never did.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+VALIDATION = "validation"
+
+# two-sided 95% Student-t critical values t_{0.975, df}, df = 1..30
+_T975 = (
+    12.7062, 4.3027, 3.1824, 2.7764, 2.5706, 2.4469, 2.3646, 2.3060, 2.2622, 2.2281,
+    2.2010, 2.1788, 2.1604, 2.1448, 2.1314, 2.1199, 2.1098, 2.1009, 2.0930, 2.0860,
+    2.0796, 2.0739, 2.0687, 2.0639, 2.0595, 2.0555, 2.0518, 2.0484, 2.0452, 2.0423,
+)  # fmt: skip
+
+
+def t_critical(df: int) -> float:
+    """t_{0.975, df}: the half-width factor of a two-sided 95% interval (no scipy needed).
+
+    Exact table for df <= 30, the Cornish-Fisher expansion beyond (error < 1e-4).
+
+    Raises:
+        ValueError: ``df < 1``.
+    """
+    if df < 1:
+        raise ValueError(f"degrees of freedom must be >= 1, got {df}")
+    if df <= len(_T975):
+        return _T975[df - 1]
+    z = 1.959963984540054
+    g1 = (z**3 + z) / 4
+    g2 = (5 * z**5 + 16 * z**3 + 3 * z) / 96
+    g3 = (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / 384
+    g4 = (79 * z**9 + 776 * z**7 + 1482 * z**5 - 1920 * z**3 - 945 * z) / 92160
+    return z + g1 / df + g2 / df**2 + g3 / df**3 + g4 / df**4
+
+
+def mean_ci(values: Sequence[float] | NDArray[Any], axis: int = 0) -> tuple[Any, Any]:
+    """Mean and the half-width of its 95% t-interval along ``axis`` (NaN half-width for n < 2)."""
+    a = np.asarray(values, dtype=float)
+    n = a.shape[axis]
+    if n == 0:
+        nan = np.full(np.delete(a.shape, axis), np.nan)
+        return nan, nan.copy()
+    mean = a.mean(axis=axis)
+    if n < 2:
+        return mean, np.full_like(np.asarray(mean, dtype=float), np.nan)
+    half = t_critical(n - 1) * a.std(axis=axis, ddof=1) / math.sqrt(n)
+    return mean, half
+
+
+@dataclass
+class RunData:
+    """One run as the reports see it.
+
+    Attributes:
+        experiment: the sweep's experiment (the run directory's parent folder).
+        method: the run's method label (``radius-ppo``).
+        seed, env: its seed and training env.
+        metrics: column → (evaluations,) values; ``steps`` and ``validation/return`` always,
+            ``<eval label>/return`` etc. for each evaluating env.
+        budget: its step budget (config ``steps``).
+        stop: its early-stop return (None: no early stop).
+        eval_labels: the evaluating envs it was evaluated on, in order.
+        observation: the observation's description (``object(eta=1,objects=...)``).
+        rad_eval_augment: whether RAD observations were augmented in evaluation.
+        threshold: the training env's "solved" bar.
+        finished: it has its ``done`` marker.
+        summary: its summary.json (finished runs).
+        run_dir: where it was read from (None for synthetic data).
+        error: the last line of its error.txt, if any.
+        config: its saved RunConfig fields (n_envs, eval_every, hyperparams, ...).
+    """
+
+    experiment: str
+    method: str
+    seed: int
+    env: str
+    metrics: dict[str, NDArray[np.float64]]
+    budget: int = 0
+    stop: float | None = None
+    eval_labels: tuple[str, ...] = ()
+    observation: str = ""
+    rad_eval_augment: bool = True
+    threshold: float = math.nan
+    finished: bool = True
+    summary: dict[str, Any] = field(default_factory=dict)
+    run_dir: Path | None = None
+    error: str | None = None
+    config: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def steps(self) -> NDArray[np.float64]:
+        return self.metrics["steps"]
+
+    @property
+    def last_step(self) -> float:
+        return float(self.steps[-1]) if len(self.steps) else 0.0
+
+    def has(self, key: str) -> bool:
+        return key in self.metrics and len(self.metrics[key]) > 0
+
+    def final(self, key: str) -> float:
+        """The last evaluation's value of ``key`` (NaN when absent)."""
+        return float(self.metrics[key][-1]) if self.has(key) else math.nan
+
+    def steps_to(self, threshold: float, key: str = f"{VALIDATION}/return") -> float:
+        """First evaluation step at which ``key`` >= ``threshold``; inf if never."""
+        if not self.has(key):
+            return math.inf
+        hit = np.nonzero(self.metrics[key] >= threshold)[0]
+        return float(self.steps[hit[0]]) if len(hit) else math.inf
+
+    def held(self, key: str, grid: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``key`` at each step of ``grid``: its last evaluation at or before it (module doc)."""
+        values = self.metrics[key]
+        idx = np.searchsorted(self.steps, grid, side="right") - 1
+        return np.where(idx >= 0, values[np.clip(idx, 0, None)], np.nan)
+
+
+def ret(label: str) -> str:
+    """The metrics column of the mean return on ``label`` (``validation`` or an eval env)."""
+    return f"{label}/return"
+
+
+def step_grid(runs: Iterable[RunData]) -> NDArray[np.float64]:
+    """Every evaluation step of any of ``runs``, sorted (the x-axis of held curves)."""
+    steps = [r.steps for r in runs]
+    return np.unique(np.concatenate(steps)) if steps else np.zeros(0)
+
+
+def held_curves(
+    runs: Sequence[RunData], key: str, grid: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """(runs, len(grid)) held values of ``key``; rows of runs without the column are NaN."""
+    rows = [r.held(key, grid) if r.has(key) else np.full(len(grid), np.nan) for r in runs]
+    return np.array(rows).reshape(len(runs), len(grid))
+
+
+def median_steps(values: Iterable[float]) -> float:
+    """Median with ``inf`` for "never"; NaN for no values."""
+    a = np.asarray(list(values), dtype=float)
+    return float(np.median(a)) if len(a) else math.nan
+
+
+def group(runs: Iterable[RunData]) -> dict[str, dict[str, list[RunData]]]:
+    """experiment → method → runs sorted by seed, both in order of first appearance."""
+    out: dict[str, dict[str, list[RunData]]] = {}
+    for r in runs:
+        out.setdefault(r.experiment, {}).setdefault(r.method, []).append(r)
+    for methods in out.values():
+        for rs in methods.values():
+            rs.sort(key=lambda r: r.seed)
+    return out
+
+
+# -- reading run directories --------------------------------------------------------------------
+
+
+def read_metrics(path: Path, strict: bool = True) -> dict[str, NDArray[np.float64]]:
+    """metrics.csv as column → values.
+
+    Args:
+        strict: raise on a malformed row; otherwise stop at it (an unfinished run may end in a
+            half-written line).
+
+    Raises:
+        ValueError: a malformed file (strict), naming the file and line.
+    """
+    columns: dict[str, list[float]] = {}
+    with path.open(newline="", encoding="utf-8") as f:
+        reader = csv.reader(f)
+        header = next(reader, None)
+        if not header or "steps" not in header:
+            raise ValueError(f"{path}: no header with a 'steps' column")
+        for name in header:
+            columns[name] = []
+        for line_no, row in enumerate(reader, start=2):
+            try:
+                if len(row) != len(header):
+                    raise ValueError(f"{len(row)} fields, the header has {len(header)}")
+                values = [float(v) for v in row]
+            except ValueError as err:
+                if strict:
+                    raise ValueError(f"{path}, line {line_no}: {err}") from None
+                break
+            for name, v in zip(header, values, strict=True):
+                columns[name].append(v)
+    return {k: np.asarray(v, dtype=float) for k, v in columns.items()}
+
+
+def load_run(run_dir: str | Path, experiment: str | None = None) -> RunData:
+    """One run directory as :class:`RunData` (finished or not).
+
+    Raises:
+        FileNotFoundError: no config.json.
+        ValueError: unreadable files of a finished run.
+    """
+    from .registry import get_spec
+
+    run_dir = Path(run_dir)
+    config_file = run_dir / "config.json"
+    if not config_file.is_file():
+        raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
+    data = json.loads(config_file.read_text(encoding="utf-8"))
+    config = data["config"]
+    finished = (run_dir / "done").is_file()
+    metrics_file = run_dir / "metrics.csv"
+    if metrics_file.is_file():
+        metrics = read_metrics(metrics_file, strict=finished)
+    elif finished:
+        raise ValueError(f"{run_dir} is marked done but has no metrics.csv")
+    else:
+        metrics = {"steps": np.zeros(0), ret(VALIDATION): np.zeros(0)}
+    summary = json.loads((run_dir / "summary.json").read_text()) if finished else {}
+    labels = tuple(
+        k[: -len("/return")] for k in metrics if k.endswith("/return") and k != ret(VALIDATION)
+    )
+    threshold = summary.get("threshold")
+    if threshold is None:
+        try:
+            threshold = get_spec(config["env"]).threshold
+        except ValueError:
+            threshold = math.nan
+    error_file = run_dir / "error.txt"
+    error = None
+    if error_file.is_file():
+        lines = [x for x in error_file.read_text(errors="replace").splitlines() if x.strip()]
+        error = lines[-1].strip() if lines else "error.txt is empty"
+    stop = config.get("stop")
+    return RunData(
+        experiment=experiment or run_dir.parent.name,
+        method=data.get("method", "?"),
+        seed=int(config.get("seed", 0)),
+        env=str(config.get("env")),
+        metrics=metrics,
+        budget=int(config.get("steps", 0)),
+        stop=None if stop is None else float(stop),
+        eval_labels=labels,
+        observation=str(data.get("observation", "")),
+        rad_eval_augment=bool(config.get("rad_eval_augment", True)),
+        threshold=float(threshold),
+        finished=finished,
+        summary=summary,
+        run_dir=run_dir,
+        error=error,
+        config=config,
+    )
+
+
+def find_run_dirs(root: str | Path) -> list[tuple[str, Path]]:
+    """(experiment, run_dir) under ``root``: ``root/<experiment>/<run>`` or ``root/<run>``.
+
+    Runs directly under ``root`` (``crop-marl train --out root``) are grouped by training env.
+    Hidden entries (locks, runs being moved into place) are skipped.
+    """
+    root = Path(root)
+    found: list[tuple[str, Path]] = []
+    for child in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        if (child / "config.json").is_file():
+            env = json.loads((child / "config.json").read_text())["config"]["env"]
+            found.append((Path(env).stem, child))
+            continue
+        for run in sorted(p for p in child.iterdir() if p.is_dir() and not p.name.startswith(".")):
+            if (run / "config.json").is_file():
+                found.append((child.name, run))
+    return found
+
+
+def load_runs(root: str | Path) -> tuple[list[RunData], list[str]]:
+    """Every run under ``root`` (see :func:`find_run_dirs`) and a note per one that can't be read.
+
+    Raises:
+        FileNotFoundError: ``root`` is not a folder, or holds no run directories.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root} is not a folder")
+    dirs = find_run_dirs(root)
+    if not dirs:
+        raise FileNotFoundError(
+            f"no run directories under {root} (expected {root}/<experiment>/<run>/config.json)"
+        )
+    runs, problems = [], []
+    for experiment, run_dir in dirs:
+        try:
+            runs.append(load_run(run_dir, experiment))
+        except (OSError, ValueError, KeyError) as err:
+            problems.append(f"{run_dir}: {err}")
+    return runs, problems

@@ -1,0 +1,692 @@
+"""Sweeps: every (experiment, method, seed) of a spec, in parallel, resumable at any moment.
+
+``crop-marl sweep SPEC --out DIR`` runs each run of the spec (:mod:`crop_marl.sweep_spec`) that is
+not finished yet into ``DIR/<experiment>/<run_name>``:
+
+- A run directory with ``done`` is never redone; one without is cleared and run from scratch
+  (:func:`crop_marl.train.train` does both), so a sweep can be stopped at any moment — Ctrl-C,
+  SIGKILL, a lost machine — and the same command resumes it.
+- Local backend (default): one worker process per run, at most ``--workers`` at a time (default:
+  one per core), each with one torch thread. Workers come from a ``forkserver`` that has imported
+  torch and SB3 once (``spawn`` where there is no forkserver). A worker exits as soon as the sweep
+  process dies, and holds an exclusive lock (``DIR/<experiment>/.<run_name>.lock``) while it trains,
+  so neither an orphan nor a second sweep on the same folder can write into a run another process
+  is redoing.
+- A run that fails leaves ``error.txt`` (the traceback) in its directory; the others go on, the
+  sweep ends with a summary and exit status 1, and the next invocation retries it.
+- ``--backend ray``: the same runs as Ray tasks of one CPU each, on a local Ray instance or the
+  cluster at ``--address``. Each task trains in a temporary folder on its node and sends the run
+  directory back, which the sweep moves into place in one rename — so the cluster needs no shared
+  filesystem, only crop-marl installed on its nodes. Ray is the optional extra
+  ``pip install "crop-marl[ray]"``.
+
+The resolved spec (every run's full config) is written to ``DIR/spec.json``; a previous one that
+differs is kept as ``DIR/spec.<time>.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import fnmatch
+import io
+import json
+import multiprocessing
+import multiprocessing.connection
+import os
+import shutil
+import signal
+import sys
+import tarfile
+import tempfile
+import threading
+import time
+import traceback
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the CLI imports this module for every command: keep torch out of it
+    from .sweep_spec import PlannedRun, SweepSpec
+    from .train import RunConfig
+
+BACKENDS = ("local", "ray")
+ERROR_FILE = "error.txt"
+EXIT_FAILED = 1
+EXIT_ORPHANED = 70
+EXIT_BUSY = 75
+POLL_SECONDS = 0.5
+
+
+class BackendUnavailable(RuntimeError):
+    """The chosen backend cannot be used here (e.g. ray is not installed)."""
+
+
+@dataclass
+class Outcome:
+    """What became of one run in this invocation."""
+
+    run: PlannedRun
+    status: str  # "done", "failed", "busy"
+    seconds: float = 0.0
+    message: str = ""
+    summary: dict[str, Any] | None = None
+
+
+@dataclass
+class SweepResult:
+    """A sweep's tally; ``exit_code`` is 0 only when every selected run is finished."""
+
+    out: Path
+    selected: int
+    already_done: int
+    outcomes: list[Outcome] = field(default_factory=list)
+    mismatched: list[str] = field(default_factory=list)
+    interrupted: bool = False
+
+    def count(self, status: str) -> int:
+        return sum(o.status == status for o in self.outcomes)
+
+    @property
+    def exit_code(self) -> int:
+        if self.interrupted:
+            return 130
+        return 0 if self.count("failed") == 0 and self.count("busy") == 0 else 1
+
+
+def default_workers() -> int:
+    """One per core this process may use."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
+
+
+def select(runs: list[PlannedRun], only: Sequence[str] | None) -> list[PlannedRun]:
+    """The runs whose ``experiment/run_name`` (or run name) matches any glob in ``only``."""
+    if not only:
+        return list(runs)
+    return [
+        r
+        for r in runs
+        if any(
+            fnmatch.fnmatchcase(r.key, p) or fnmatch.fnmatchcase(r.config.run_name, p) for p in only
+        )
+    ]
+
+
+def lock_path(out: Path, run: PlannedRun) -> Path:
+    return out / run.experiment / f".{run.config.run_name}.lock"
+
+
+class RunLock:
+    """An exclusive, non-blocking ``flock`` on a file beside a run directory.
+
+    The kernel drops it when its holder dies, however it dies. Lock files are never deleted
+    (deleting them would race with a process about to lock them). Without ``fcntl`` (Windows)
+    locking is a no-op.
+    """
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._fd: int | None = None
+
+    def acquire(self) -> bool:
+        try:
+            import fcntl
+        except ImportError:
+            return True
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            return False
+        self._fd = fd
+        return True
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the descriptor releases the flock
+            self._fd = None
+
+
+def write_error(run_dir: Path, text: str) -> Path:
+    from .train import write_atomic
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / ERROR_FILE
+    write_atomic(path, text if text.endswith("\n") else text + "\n")
+    return path
+
+
+def last_line(text: str) -> str:
+    lines = [line for line in text.strip().splitlines() if line.strip()]
+    return lines[-1].strip() if lines else ""
+
+
+# -- the local backend --------------------------------------------------------------------------
+
+
+def _exit_with_parent() -> None:
+    """End this worker the moment the process that started it dies (e.g. SIGKILLed)."""
+    parent = multiprocessing.parent_process()
+    if parent is None or parent.sentinel is None:
+        return
+
+    def watch() -> None:
+        multiprocessing.connection.wait([parent.sentinel])
+        os._exit(EXIT_ORPHANED)
+
+    threading.Thread(target=watch, name="crop-marl-parent-watch", daemon=True).start()
+
+
+def _local_worker(config: RunConfig, run_dir: str, lock_file: str) -> None:
+    """Body of one worker process: lock, train, and on failure write error.txt."""
+    _exit_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the sweep process stops its workers itself
+    lock = RunLock(Path(lock_file))
+    if not lock.acquire():
+        sys.exit(EXIT_BUSY)
+    try:
+        from .train import train
+
+        train(config, run_dir)
+    except Exception:
+        write_error(Path(run_dir), traceback.format_exc())
+        sys.exit(EXIT_FAILED)
+    finally:
+        lock.release()
+
+
+def _context(start: bool = False) -> Any:
+    """The worker context; ``start`` launches the forkserver now (its imports overlap ours)."""
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        ctx = multiprocessing.get_context("forkserver")
+        # imported once in the server; every worker forked from it starts without the ~4 s import
+        ctx.set_forkserver_preload(["crop_marl.sweep", "crop_marl.train"])
+        if start:
+            from multiprocessing import forkserver
+
+            forkserver.ensure_running()
+        return ctx
+    return multiprocessing.get_context("spawn")
+
+
+def _local_outcome(run: PlannedRun, out: Path, exitcode: int | None, seconds: float) -> Outcome:
+    from .train import is_finished
+
+    run_dir = run.run_dir(out)
+    if exitcode == 0 and is_finished(run_dir):
+        summary = json.loads((run_dir / "summary.json").read_text())
+        return Outcome(run, "done", seconds, summary=summary)
+    if exitcode == EXIT_BUSY:
+        return Outcome(run, "busy", seconds, "another process holds this run's lock")
+    error = run_dir / ERROR_FILE
+    if exitcode == EXIT_FAILED and error.is_file():
+        return Outcome(run, "failed", seconds, last_line(error.read_text()))
+    if exitcode is not None and exitcode < 0:
+        why = f"worker killed by signal {signal.Signals(-exitcode).name}"
+    else:
+        why = f"worker ended with exit status {exitcode} and no {ERROR_FILE}"
+    write_error(run_dir, why + " (out of memory?)" if exitcode == -signal.SIGKILL else why)
+    return Outcome(run, "failed", seconds, why)
+
+
+def run_local(
+    runs: list[PlannedRun], out: Path, workers: int, on_outcome: Callable[[Outcome | None], None]
+) -> None:
+    """Run ``runs`` in at most ``workers`` worker processes; report each as it ends."""
+    ctx = _context()
+    pending = deque(runs)
+    running: dict[Any, tuple[Any, PlannedRun, float]] = {}
+    try:
+        while pending or running:
+            while pending and len(running) < workers:
+                run = pending.popleft()
+                proc = ctx.Process(
+                    target=_local_worker,
+                    args=(run.config, str(run.run_dir(out)), str(lock_path(out, run))),
+                    name=f"crop-marl {run.key}",
+                )
+                proc.start()
+                running[proc.sentinel] = (proc, run, time.perf_counter())
+            ready = multiprocessing.connection.wait(list(running), timeout=POLL_SECONDS)
+            for sentinel in ready:
+                proc, run, t0 = running.pop(sentinel)
+                proc.join()
+                on_outcome(_local_outcome(run, out, proc.exitcode, time.perf_counter() - t0))
+            on_outcome(None)  # a tick, for the ETA
+    finally:
+        for proc, _, _ in running.values():  # only on an interrupt or an error of the sweep itself
+            proc.terminate()
+        for proc, _, _ in running.values():
+            proc.join(10)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+
+
+# -- the Ray backend ----------------------------------------------------------------------------
+
+
+def import_ray() -> Any:
+    try:
+        import ray
+    except ImportError:
+        raise BackendUnavailable(
+            "the ray backend needs Ray: pip install 'crop-marl[ray]' (or pip install 'ray>=2.9')"
+        ) from None
+    return ray
+
+
+def _pack(folder: Path) -> bytes:
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz") as tar:
+        tar.add(folder, arcname=".")
+    return buf.getvalue()
+
+
+def _ray_train(config: RunConfig) -> dict[str, Any]:
+    """A Ray task: train in a temporary folder on this node, return the run directory packed."""
+    from .train import train
+
+    tmp = Path(tempfile.mkdtemp(prefix="crop-marl-"))
+    run_dir = tmp / config.run_name
+    error = None
+    try:
+        train(config, run_dir)
+    except Exception:
+        error = traceback.format_exc()
+    try:
+        archive = _pack(run_dir) if run_dir.is_dir() else None
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return {"error": error, "archive": archive}
+
+
+def install(archive: bytes | None, run_dir: Path, error: str | None = None) -> None:
+    """Put a packed run directory at ``run_dir`` in one rename (with ``error.txt`` if it failed).
+
+    The caller holds the run's lock, so no one else installs into the same place.
+    """
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    for stale in run_dir.parent.glob(f".{run_dir.name}.incoming*"):  # a sweep killed mid-install
+        shutil.rmtree(stale, ignore_errors=True)
+    incoming = run_dir.with_name(f".{run_dir.name}.incoming{os.getpid()}")
+    incoming.mkdir()
+    if archive is not None:
+        with tarfile.open(fileobj=io.BytesIO(archive), mode="r:gz") as tar:
+            if hasattr(tarfile, "data_filter"):
+                tar.extractall(incoming, filter="data")
+            else:  # Python < 3.11.4
+                tar.extractall(incoming)  # noqa: S202 - our own archive
+    if error is not None:
+        write_error(incoming, error)
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    os.replace(incoming, run_dir)
+
+
+def run_ray(
+    runs: list[PlannedRun],
+    out: Path,
+    workers: int,
+    address: str | None,
+    on_outcome: Callable[[Outcome | None], None],
+) -> None:
+    """Run ``runs`` as Ray tasks (one CPU each); report each as it ends.
+
+    Connects to ``address`` when given (``"auto"``, ``"ray://host:10001"``...), else starts a
+    local instance with ``workers`` CPUs; an instance this call started is shut down at the end.
+    """
+    ray = import_ray()
+    started = False
+    if not ray.is_initialized():
+        # a task's traceback comes back in its result: worker logs would only break the progress bar
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        started = True
+    task = ray.remote(num_cpus=1, max_retries=0)(_ray_train)
+    in_flight: dict[Any, tuple[PlannedRun, RunLock, float]] = {}
+    try:
+        for run in runs:
+            lock = RunLock(lock_path(out, run))
+            if not lock.acquire():
+                on_outcome(Outcome(run, "busy", 0.0, "another process holds this run's lock"))
+                continue
+            in_flight[task.remote(run.config)] = (run, lock, time.perf_counter())
+        while in_flight:
+            ready, _ = ray.wait(list(in_flight), num_returns=1, timeout=POLL_SECONDS)
+            for ref in ready:
+                run, lock, t0 = in_flight.pop(ref)
+                try:
+                    on_outcome(_ray_outcome(ray, ref, run, out, time.perf_counter() - t0))
+                finally:
+                    lock.release()
+            on_outcome(None)
+    finally:
+        for ref, (_, lock, _) in in_flight.items():
+            ray.cancel(ref, force=True)
+            lock.release()
+        if started:
+            ray.shutdown()
+
+
+def _ray_outcome(ray: Any, ref: Any, run: PlannedRun, out: Path, seconds: float) -> Outcome:
+    run_dir = run.run_dir(out)
+    try:
+        result = ray.get(ref)
+    except Exception as err:  # the task's worker died, the node was lost, ...
+        text = f"ray task failed: {type(err).__name__}: {err}"
+        write_error(run_dir, text)
+        return Outcome(run, "failed", seconds, last_line(text))
+    install(result["archive"], run_dir, result["error"])
+    if result["error"] is not None:
+        return Outcome(run, "failed", seconds, last_line(result["error"]))
+    summary = json.loads((run_dir / "summary.json").read_text())
+    return Outcome(run, "done", seconds, summary=summary)
+
+
+# -- the sweep ----------------------------------------------------------------------------------
+
+
+def write_resolved_spec(out: Path, resolved: dict[str, Any]) -> Path:
+    """``out/spec.json``; a previous one that differs is kept as ``spec.<time>.json``."""
+    from .train import write_atomic
+
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "spec.json"
+    text = json.dumps(resolved, indent=2, default=str)
+    if path.is_file():
+        old = path.read_text(encoding="utf-8")
+        if old == text:
+            return path
+        stamp = time.strftime("%Y%m%dT%H%M%S", time.localtime(path.stat().st_mtime))
+        os.replace(path, out / f"spec.{stamp}.json")
+    write_atomic(path, text)
+    return path
+
+
+def config_mismatch(run: PlannedRun, run_dir: Path) -> str | None:
+    """How a finished run's saved config differs from the planned one (None: it does not)."""
+    from .sweep_spec import json_roundtrip
+
+    try:
+        saved = json.loads((run_dir / "config.json").read_text())["config"]
+    except (OSError, ValueError, KeyError):
+        return "its config.json cannot be read"
+    planned = json_roundtrip(run.config.to_json())
+    diffs = [
+        f"{k} {saved.get(k)!r} (planned {v!r})" for k, v in planned.items() if saved.get(k) != v
+    ]
+    return ", ".join(diffs) if diffs else None
+
+
+def run_sweep(
+    spec: SweepSpec | str | Path,
+    out: str | Path,
+    seeds: int | None = None,
+    steps_scale: float = 1.0,
+    workers: int | None = None,
+    backend: str = "local",
+    address: str | None = None,
+    only: Sequence[str] | None = None,
+    dry_run: bool = False,
+    console: Any = None,
+) -> SweepResult:
+    """Run every unfinished run of ``spec`` into ``out``; see the module docstring.
+
+    Raises:
+        SpecError: a bad spec, ``seeds`` or ``steps_scale``.
+        ValueError: a bad backend or worker count.
+        BackendUnavailable: ``backend="ray"`` without ray installed.
+        KeyboardInterrupt: after stopping the workers (finished runs stay finished).
+    """
+    from rich.console import Console
+
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if workers is not None and workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers!r}")
+    if backend == "ray" and not dry_run:
+        import_ray()  # fail before any work
+    elif backend == "local" and not dry_run:
+        _context(start=True)  # before our own torch import below, which it then overlaps
+
+    from .sweep_spec import load_spec
+    from .train import is_finished
+
+    console = console or Console(stderr=True, soft_wrap=True)  # whole lines in logs
+    spec = spec if not isinstance(spec, (str, Path)) else load_spec(spec)
+    out = Path(out)
+    all_runs = spec.runs(seeds=seeds, steps_scale=steps_scale)
+    runs = select(all_runs, only)
+    if not runs:
+        raise ValueError(
+            f"--only {' '.join(only or [])!r} matches none of the {len(all_runs)} runs "
+            f"(patterns match 'experiment/run_name' or 'run_name', e.g. '*radius*' or 'Maze11/*s0')"
+        )
+    finished = [r for r in runs if is_finished(r.run_dir(out))]
+    todo = [r for r in runs if not is_finished(r.run_dir(out))]
+    result = SweepResult(out, len(runs), len(finished))
+    for r in finished:
+        diff = config_mismatch(r, r.run_dir(out))
+        if diff:
+            result.mismatched.append(f"{r.key}: {diff}")
+    workers = workers or default_workers()
+    console.print(
+        f"[bold]sweep {spec.name}[/] → {out}: {len(runs)} runs, {len(finished)} finished, "
+        f"{len(todo)} to run on {backend} backend"
+        + (f" ({min(workers, len(todo))} workers)" if backend == "local" and todo else "")
+    )
+    if dry_run:
+        for r in runs:
+            state = (
+                "finished"
+                if r in finished
+                else ("unfinished" if r.run_dir(out).exists() else "new")
+            )
+            console.print(f"  {r.key}  [{state}]  steps {r.config.steps:,}")
+        return result
+    write_resolved_spec(
+        out,
+        spec.resolved(all_runs, seeds=seeds, steps_scale=steps_scale, only=list(only or [])),
+    )
+    if todo:
+        _execute(todo, out, workers, backend, address, result, console)
+    print_result(result, console)
+    return result
+
+
+def _execute(
+    todo: list[PlannedRun],
+    out: Path,
+    workers: int,
+    backend: str,
+    address: str | None,
+    result: SweepResult,
+    console: Any,
+) -> None:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    t0 = time.perf_counter()
+    progress = Progress(
+        TextColumn("[bold]runs"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("failed {task.fields[failed]}"),
+        TimeElapsedColumn(),
+        TextColumn("ETA {task.fields[eta]}"),
+        console=console,
+    )
+    task = progress.add_task(
+        "runs", total=result.selected, completed=result.already_done, failed=0, eta="?"
+    )
+
+    def on_outcome(outcome: Outcome | None) -> None:
+        if outcome is not None:
+            result.outcomes.append(outcome)
+            progress.advance(task)
+            progress.console.print(_outcome_line(outcome))
+        done_now = len(result.outcomes)
+        left = len(todo) - done_now
+        eta = "?" if done_now == 0 else _duration((time.perf_counter() - t0) / done_now * left)
+        progress.update(task, failed=result.count("failed"), eta=eta if left else "0s")
+
+    with progress:
+        try:
+            if backend == "local":
+                run_local(todo, out, workers, on_outcome)
+            else:
+                run_ray(todo, out, workers, address, on_outcome)
+        except KeyboardInterrupt:
+            result.interrupted = True
+    if result.interrupted:
+        print_result(result, console)
+        raise KeyboardInterrupt
+
+
+def _duration(seconds: float) -> str:
+    seconds = int(round(seconds))
+    h, rest = divmod(seconds, 3600)
+    m, s = divmod(rest, 60)
+    return f"{h}h{m:02d}m" if h else (f"{m}m{s:02d}s" if m else f"{s}s")
+
+
+def _outcome_line(o: Outcome) -> str:
+    if o.status == "done" and o.summary:
+        final = o.summary["final"]
+        evals = "  ".join(
+            f"{k.split('/')[0]} {v:.1f}"
+            for k, v in final.items()
+            if k.endswith("/return") and not k.startswith("validation/")
+        )
+        return (
+            f"[green]done[/]   {o.run.key}  {o.summary['steps']:,} steps  "
+            f"validation {final['validation/return']:.1f}  {evals}  ({_duration(o.seconds)})"
+        )
+    colour = "red" if o.status == "failed" else "yellow"
+    return f"[{colour}]{o.status}[/] {o.run.key}: {o.message}"
+
+
+def print_result(result: SweepResult, console: Any) -> None:
+    done, failed, busy = result.count("done"), result.count("failed"), result.count("busy")
+    finished = result.already_done + done
+    head = "interrupted" if result.interrupted else "sweep finished"
+    console.print(
+        f"[bold]{head}[/]: {finished}/{result.selected} runs finished "
+        f"({result.already_done} before, {done} now), {failed} failed, {busy} busy"
+    )
+    for o in result.outcomes:
+        if o.status == "failed":
+            console.print(f"  [red]failed[/] {o.run.key}: {o.message}")
+            console.print(f"         see {o.run.run_dir(result.out) / ERROR_FILE}")
+        elif o.status == "busy":
+            console.print(f"  [yellow]busy[/] {o.run.key}: {o.message}; run the sweep again later")
+    if failed:
+        console.print("  the same command retries the failed runs (their directories are cleared)")
+    if result.interrupted:
+        console.print("  the same command resumes; finished runs are kept")
+    for line in result.mismatched:
+        console.print(
+            f"  [yellow]note[/] finished run {line}; kept as is — a finished run is never "
+            "redone (use another --out for the new config)"
+        )
+
+
+# -- the command --------------------------------------------------------------------------------
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return value
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    try:
+        result = run_sweep(
+            args.spec,
+            args.out,
+            seeds=args.seeds,
+            steps_scale=args.steps_scale,
+            workers=args.workers,
+            backend=args.backend,
+            address=args.address,
+            only=args.only,
+            dry_run=args.dry_run,
+        )
+    except BackendUnavailable as err:
+        print(f"crop-marl sweep: error: {err}", file=sys.stderr)
+        return 2
+    return result.exit_code
+
+
+def add_parser(subparsers: Any) -> None:
+    """Register ``crop-marl sweep`` (called by :mod:`crop_marl.cli`)."""
+    p = subparsers.add_parser(
+        "sweep",
+        help="run an experiment spec (experiments x methods x seeds), resumable",
+        description=(
+            "Run every unfinished run of an experiment spec (TOML, see examples/specs/) into "
+            "OUT/<experiment>/<run_name>. Finished runs are never redone; interrupt at any time "
+            "and rerun the same command to resume; failed runs are retried."
+        ),
+    )
+    p.add_argument("spec", help="spec file, e.g. examples/specs/evaluation.toml")
+    p.add_argument("--out", required=True, help="sweep folder (created)")
+    p.add_argument(
+        "--seeds", type=_positive_int, default=None, help="seeds 0..N-1 instead of the spec's"
+    )
+    p.add_argument(
+        "--steps-scale",
+        type=_positive_float,
+        default=1.0,
+        help="multiply every step budget (e.g. 0.05 for a quick check)",
+    )
+    p.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=None,
+        help=f"parallel runs (default: one per core, here {default_workers()}); with --backend "
+        "ray, the CPUs of the local Ray instance (a cluster brings its own)",
+    )
+    p.add_argument("--backend", choices=BACKENDS, default="local")
+    p.add_argument(
+        "--address",
+        default=None,
+        help="Ray cluster address (with --backend ray; default: a local Ray instance)",
+    )
+    p.add_argument(
+        "--only",
+        action="append",
+        default=None,
+        metavar="PATTERN",
+        help="only runs matching this glob on 'experiment/run_name' or 'run_name' "
+        "(repeatable), e.g. '*radius*' or 'Maze11/*__s0'",
+    )
+    p.add_argument(
+        "--dry-run", action="store_true", help="list the runs and their state, run nothing"
+    )
+    p.set_defaults(func=cmd_sweep)
+
+
+__all__ = ["add_parser", "run_sweep", "SweepResult", "Outcome", "RunLock", "select"]

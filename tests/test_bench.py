@@ -1,0 +1,103 @@
+"""``crop-marl bench`` runs and reports every figure under its stable key (no timing assertions)."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from crop_marl import bench
+from crop_marl.cli import main
+
+OBS = ("full", "radius", "action", "object", "rad")
+
+
+def expected_keys() -> set[str]:
+    keys = {
+        f"env.{view}.{env}.{obs}"
+        for view in ("parallel", "aec", "gym")
+        for env in ("HoleyGrid", "Maze11", "Mazes11")
+        for obs in OBS
+    }
+    keys |= {"env.parallel.HoleyGrid_4a.radius", "agent_steps.parallel.HoleyGrid_4a.radius"}
+    keys |= {f"obs_us.{obs}" for obs in OBS}
+    keys |= {"vec.supersuit_path", "vec.native", "vec.dummy_gym"}
+    for obs in OBS:
+        keys |= {
+            f"train.ceiling.{obs}",
+            f"train.supersuit.{obs}",
+            f"train.native.{obs}",
+            f"train_ratio_to_ceiling.{obs}",
+            f"train_ratio_to_ceiling_supersuit.{obs}",
+            f"train_rollout_ratio.native.{obs}",
+            f"train_rollout_ratio.supersuit.{obs}",
+        }
+    keys |= {
+        "train_profile.obs_to_float_us",
+        "train_profile.policy_forward_us",
+        "train_profile.env_step_us.ceiling",
+        "train_profile.env_step_us.supersuit",
+        "train_profile.env_step_us.native",
+    }
+    keys |= {"eval_share.Mazes7", "eval_share.Mazes7_projected_200k"}
+    keys |= {"eval_seconds_per_evaluation.Mazes7"}
+    keys |= {"sweep_scaling", "sweep_seconds.1", "sweep_seconds.2"}
+    return keys
+
+
+def check_result(result: dict) -> None:
+    figures = {k: v for k, v in result.items() if k not in ("meta", "targets")}
+    assert set(figures) == expected_keys()
+    for key, value in figures.items():
+        assert isinstance(value, float) and math.isfinite(value) and value > 0, key
+    meta = result["meta"]
+    assert meta["mode"] in ("quick", "full", "smoke")
+    assert {"timer", "statistic", "cpu_count", "load_average_start", "versions"} <= set(meta)
+    assert set(result["targets"]) == set(bench.TARGETS)
+    for target in result["targets"].values():
+        assert set(target) == {"what", "target", "value", "met"}
+    json.dumps(result)  # every value is plain JSON
+
+
+def test_every_key_with_a_tiny_budget(monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    smoke = replace(
+        bench.QUICK,
+        mode="smoke",
+        reps=1,
+        train_reps=1,
+        env_seconds=0.002,
+        vec_seconds=0.002,
+        train_steps=64,
+        train_hyper={"n_steps": 16, "batch_size": 32, "n_epochs": 1},
+        eval_steps=64,
+        eval_hyper={"n_steps": 16, "batch_size": 32, "n_epochs": 1},
+        sweep_runs=2,
+        sweep_steps=64,
+    )
+    monkeypatch.setattr(bench, "QUICK", smoke)
+    result = bench.run_bench(quick=True)
+    check_result(result)
+    bench.print_tables(result)
+    out = capsys.readouterr().out
+    assert "crop-marl bench" in out and "targets" in out
+
+
+def test_sections_can_be_chosen_and_unknown_ones_are_refused() -> None:
+    result = bench.run_bench(quick=True, sections=["obs"])
+    assert {k for k in result if k.startswith("obs_us.")} == {f"obs_us.{o}" for o in OBS}
+    assert not any(k.startswith("env.") for k in result)
+    with pytest.raises(ValueError, match="unknown bench sections"):
+        bench.run_bench(quick=True, sections=["nope"])
+
+
+@pytest.mark.slow
+def test_cli_quick_mode_writes_every_key(tmp_path: Path, capsys) -> None:
+    path = tmp_path / "bench.json"
+    assert main(["bench", "--quick", "--json", str(path)]) == 0
+    result = json.loads(path.read_text())
+    check_result(result)
+    assert result["meta"]["mode"] == "quick"
+    assert "targets" in capsys.readouterr().out

@@ -1,0 +1,258 @@
+"""crop_marl.report and crop_marl.results: reading run directories, statistics, the report.
+
+The report tests train four tiny runs (Full and Radius PPO, two seeds, 2k steps) once per module
+and then work only from their directories.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from crop_marl.cli import main
+from crop_marl.report import build_report
+from crop_marl.results import (
+    RunData,
+    held_curves,
+    load_run,
+    load_runs,
+    mean_ci,
+    median_steps,
+    read_metrics,
+    step_grid,
+    t_critical,
+)
+from crop_marl.train import RunConfig, train
+
+TINY = dict(
+    env="HoleyGrid",
+    steps=2048,
+    stop=40.0,
+    n_envs=2,
+    eval_every=1024,
+    hyperparams={"n_steps": 256, "batch_size": 64},
+)
+
+
+@pytest.fixture(scope="module")
+def sweep_dir(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("sweep")
+    for observation in ("full", "radius"):
+        for seed in (0, 1):
+            config = RunConfig(observation=observation, seed=seed, **TINY)
+            train(config, root / "HoleyGrid" / config.run_name)
+    return root
+
+
+# -- statistics ---------------------------------------------------------------------------------
+
+
+def test_t_critical_matches_the_table_and_continues_smoothly():
+    assert t_critical(1) == pytest.approx(12.706, abs=1e-3)
+    assert t_critical(7) == pytest.approx(2.365, abs=1e-3)  # 8 seeds
+    assert t_critical(30) == pytest.approx(2.042, abs=1e-3)
+    assert t_critical(31) == pytest.approx(2.0395, abs=2e-4)
+    assert t_critical(120) == pytest.approx(1.9799, abs=2e-4)
+    assert t_critical(10**6) == pytest.approx(1.96, abs=1e-3)
+    with pytest.raises(ValueError, match="degrees of freedom"):
+        t_critical(0)
+
+
+def test_mean_ci():
+    mean, half = mean_ci([1.0, 2.0, 3.0])
+    assert mean == 2.0 and half == pytest.approx(4.3027 * 1.0 / math.sqrt(3))
+    mean, half = mean_ci([5.0])
+    assert mean == 5.0 and math.isnan(half)
+    mean, half = mean_ci(np.array([[0.0, 10.0], [2.0, 10.0]]))
+    assert list(mean) == [1.0, 10.0] and half[1] == 0.0
+
+
+def _run(steps, values, seed=0):
+    return RunData(
+        "e",
+        "radius-ppo",
+        seed,
+        "HoleyGrid",
+        {"steps": np.array(steps, float), "validation/return": np.array(values, float)},
+    )
+
+
+def test_held_curves_hold_the_last_value_of_runs_that_stopped_early():
+    early = _run([0, 100, 200], [-100, 0, 40])
+    full = _run([0, 100, 200, 300, 400], [-100, -100, -50, 0, 42], seed=1)
+    odd = _run([0, 150], [-100, 10], seed=2)  # evaluated at other steps
+    grid = step_grid([early, full, odd])
+    assert list(grid) == [0, 100, 150, 200, 300, 400]
+    curves = held_curves([early, full, odd], "validation/return", grid)
+    assert list(curves[0]) == [-100, 0, 0, 40, 40, 40]
+    assert list(curves[1]) == [-100, -100, -100, -50, 0, 42]
+    assert list(curves[2]) == [-100, -100, 10, 10, 10, 10]
+    assert np.isnan(held_curves([early], "nope/return", grid)).all()
+
+
+def test_median_steps_counts_never_as_infinite():
+    assert median_steps([10, 20, 30]) == 20
+    assert math.isinf(median_steps([10, math.inf, math.inf]))
+    assert math.isnan(median_steps([]))
+
+
+def test_read_metrics_strict_and_lenient(tmp_path):
+    path = tmp_path / "metrics.csv"
+    path.write_text("steps,validation/return\n0,-100\n1024,-52\n2048,4")
+    assert list(read_metrics(path)["steps"]) == [0, 1024, 2048]
+    path.write_text("steps,validation/return\n0,-100\n1024,-52\n2048")  # cut mid-row
+    with pytest.raises(ValueError, match=r"metrics.csv, line 4"):
+        read_metrics(path)
+    assert list(read_metrics(path, strict=False)["steps"]) == [0, 1024]
+    path.write_text("")
+    with pytest.raises(ValueError, match="no header"):
+        read_metrics(path)
+
+
+# -- loading run directories --------------------------------------------------------------------
+
+
+def test_load_runs_reads_what_train_wrote(sweep_dir):
+    runs, problems = load_runs(sweep_dir)
+    assert problems == []
+    assert sorted((r.method, r.seed) for r in runs) == [
+        ("full-ppo", 0),
+        ("full-ppo", 1),
+        ("radius-ppo", 0),
+        ("radius-ppo", 1),
+    ]
+    r = next(r for r in runs if r.method == "radius-ppo")
+    assert r.experiment == "HoleyGrid" and r.env == "HoleyGrid" and r.finished
+    assert r.eval_labels == ("HoleyGridShift", "HoleyGridTarget")
+    assert r.threshold == 40 and r.stop == 40 and r.budget == 2048
+    assert r.observation.startswith("radius(") and r.summary["run_name"] == r.run_dir.name
+    assert r.steps[0] == 0 and len(r.steps) == len(r.metrics["HoleyGridShift/return"]) >= 2
+    assert r.config["hyperparams"] == TINY["hyperparams"]
+
+
+def test_load_runs_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="not a folder"):
+        load_runs(tmp_path / "missing")
+    with pytest.raises(FileNotFoundError, match="no run directories"):
+        load_runs(tmp_path)
+    with pytest.raises(FileNotFoundError, match="no config.json"):
+        load_run(tmp_path)
+
+
+# -- the report ---------------------------------------------------------------------------------
+
+
+def test_report_has_every_figure_and_table(sweep_dir, tmp_path):
+    out = tmp_path / "report"
+    assert main(["report", str(sweep_dir), "--out", str(out)]) == 0
+    for name in ("report.md", "curves_HoleyGrid.png", "heatmaps_HoleyGrid.png"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 1000, name
+    assert (out / "curves_HoleyGrid.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    md = (out / "report.md").read_text()
+    assert "## The paper's claims" in md and "## HoleyGrid" in md
+    # the claims table: all eight, none measurable from these runs but C1-C3 found the experiment
+    for i in range(1, 9):
+        assert f"| **C{i}**" in md
+    assert md.count("| not run |") == 8
+    assert "no finished runs of action-ppo, object-ppo in HoleyGrid" in md
+    # the experiment table: header and a row per method with seeds, returns, steps, success
+    assert (
+        "| Method | Seeds | Validation | HoleyGridShift Evaluation | HoleyGridTarget Evaluation |"
+        in md
+    )
+    rows = [
+        line
+        for line in md.splitlines()
+        if line.startswith("| FO (PPO)") or line.startswith("| Radius CROP")
+    ]
+    assert len(rows) == 2
+    for row in rows:
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        assert cells[1] == "2"
+        assert "±" in cells[2]  # mean ± CI over the two seeds
+        assert cells[6].endswith("/2")
+    assert "![learning curves of HoleyGrid](curves_HoleyGrid.png)" in md
+    assert "![action heatmaps of HoleyGrid](heatmaps_HoleyGrid.png)" in md
+    assert "hold their last value" in md  # the caption says how early stops are averaged
+    assert "`radius(rho=2,2)`" in md and "n_steps" in md
+    assert "rliable" in md
+
+
+def test_report_default_folder_and_unfinished_and_failed_runs(sweep_dir, tmp_path):
+    root = tmp_path / "runs"
+    shutil.copytree(sweep_dir, root)
+    exp = root / "HoleyGrid"
+    # an unfinished run, its metrics.csv cut mid-row, and a failed one
+    shutil.copytree(exp / "HoleyGrid__radius-ppo__s1", exp / "HoleyGrid__radius-ppo__s7")
+    cut = exp / "HoleyGrid__radius-ppo__s7"
+    (cut / "done").unlink()
+    text = (cut / "metrics.csv").read_text()
+    (cut / "metrics.csv").write_text(text[: len(text) - 20])
+    config = json.loads((cut / "config.json").read_text())
+    config["config"]["seed"] = 7
+    (cut / "config.json").write_text(json.dumps(config))
+    failed = exp / "HoleyGrid__full-ppo__s9"
+    shutil.copytree(exp / "HoleyGrid__full-ppo__s0", failed)
+    (failed / "done").unlink()
+    (failed / "error.txt").write_text("Traceback ...\nAssertionError: boom\n")
+    (exp / ".HoleyGrid__full-ppo__s0.lock").write_text("")  # a sweep's lock file is ignored
+
+    path = build_report(root)
+    assert path == root / "report" / "report.md"
+    md = path.read_text()
+    assert "Runs in" in md and "6 (4 finished, 2 not)" in md
+    assert "| 2 (+1 unfinished) |" in md and "| 2 (+1 unfinished, 1 failed) |" in md
+    assert "HoleyGrid__radius-ppo__s7`: unfinished" in md
+    assert "HoleyGrid__full-ppo__s9`: failed: AssertionError: boom" in md
+
+
+def test_report_of_chosen_runs_and_without_heatmaps(sweep_dir, tmp_path):
+    run = sweep_dir / "HoleyGrid" / "HoleyGrid__radius-ppo__s0"
+    out = tmp_path / "r"
+    assert main(["report", str(sweep_dir), "--out", str(out), "--heatmap", str(run)]) == 0
+    assert (out / "heatmap_HoleyGrid__radius-ppo__s0.png").is_file()
+    assert not (out / "heatmaps_HoleyGrid.png").exists()
+    md = (out / "report.md").read_text()
+    assert "## Action heatmaps" in md
+    out2 = tmp_path / "r2"
+    assert main(["report", str(sweep_dir), "--out", str(out2), "--no-heatmaps"]) == 0
+    assert not list(out2.glob("heat*.png")) and (out2 / "curves_HoleyGrid.png").is_file()
+
+
+def test_rliable_statistics_when_it_is_installed(sweep_dir, monkeypatch):
+    """rliable is optional; a stand-in with its API (get_interval_estimates, aggregate_iqm)."""
+    import sys
+    import types
+
+    from crop_marl.report import rliable_section
+    from crop_marl.results import group
+
+    calls = []
+
+    def get_interval_estimates(score_dict, func, reps):
+        calls.append({m: s.shape for m, s in score_dict.items()})
+        points = {m: func(s) for m, s in score_dict.items()}
+        return points, {m: np.array([p - 1, p + 1]) for m, p in points.items()}
+
+    library = types.SimpleNamespace(get_interval_estimates=get_interval_estimates)
+    metrics = types.SimpleNamespace(aggregate_iqm=lambda x: float(np.mean(x)))
+    package = types.ModuleType("rliable")
+    package.library, package.metrics = library, metrics
+    monkeypatch.setitem(sys.modules, "rliable", package)
+    monkeypatch.setitem(sys.modules, "rliable.library", library)
+    monkeypatch.setitem(sys.modules, "rliable.metrics", metrics)
+    runs, _ = load_runs(sweep_dir)
+    lines = rliable_section(group(runs))
+    assert calls and calls[0] == {"full-ppo": (2, 1), "radius-ppo": (2, 1)}  # (seeds, tasks)
+    assert any(line.startswith("- HoleyGrid, validation: full-ppo ") for line in lines)
+    assert any("HoleyGridShift" in line and "[" in line for line in lines)
+
+
+def test_report_cli_errors(tmp_path, capsys):
+    assert main(["report", str(tmp_path)]) == 2
+    assert "no run directories" in capsys.readouterr().err
