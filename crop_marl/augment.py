@@ -1,4 +1,4 @@
-"""RAD: the data-augmentation baseline on Full Observation (Laskin et al. 2020, as the paper adapts it).
+"""RAD: the augmentation baseline on Full Observation (Laskin et al. 2020, as the paper adapts it).
 
 One augmentation of a (rows, cols) grid is, in order:
 
@@ -58,7 +58,7 @@ def rad(
     crop: float = 0.84,
     cutout: tuple[float, float] = (0.04, 0.24),
 ) -> NDArray[np.int8]:
-    """One random crop + translate + cutout of ``full_obs``; same shape, −1 where nothing is seen."""
+    """A random crop + translate + cutout of ``full_obs``: same shape, −1 where nothing is seen."""
     rows, cols = full_obs.shape
     ch, cw, h0, hn, w0, wn, blank = _plan((rows, cols), crop, tuple(cutout))
     # All eight uniform draws in one call (the same numbers as separate calls, in order): the

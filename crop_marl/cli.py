@@ -49,7 +49,16 @@ def cmd_envs(args: argparse.Namespace) -> int:
     from .registry import get_spec, names
 
     table = Table(title="crop_marl environments")
-    for col in ("name", "paper", "agents", "size", "layouts", "max steps", "optimal", "evaluated on"):
+    for col in (
+        "name",
+        "paper",
+        "agents",
+        "size",
+        "layouts",
+        "max steps",
+        "optimal",
+        "evaluated on",
+    ):
         table.add_column(col)
     for name in names():
         spec = get_spec(name)
@@ -57,8 +66,14 @@ def cmd_envs(args: argparse.Namespace) -> int:
         layouts = f"{len(spec.layouts)} ({distinct} distinct)" if spec.is_pool else "1"
         rows, cols = spec.layouts[0].shape
         table.add_row(
-            name, spec.paper, str(spec.n_agents), f"{rows}x{cols}", layouts, str(spec.max_steps),
-            f"{spec.optimal_return:g}", ", ".join(spec.evaluate_on),
+            name,
+            spec.paper,
+            str(spec.n_agents),
+            f"{rows}x{cols}",
+            layouts,
+            str(spec.max_steps),
+            f"{spec.optimal_return:g}",
+            ", ".join(spec.evaluate_on),
         )
     Console().print(table)
     return 0
@@ -71,7 +86,10 @@ def cmd_render(args: argparse.Namespace) -> int:
     from .render import coverage_rgb, layout_rgb, mosaic, rgb_array, save_png
 
     env = GridParallelEnv(
-        args.env, observation=args.observation, n_agents=args.n_agents, random_start=args.random_start
+        args.env,
+        observation=args.observation,
+        n_agents=args.n_agents,
+        random_start=args.random_start,
     )
     core = env.core
     if core.spec.is_pool and args.observation is None:
@@ -79,9 +97,16 @@ def cmd_render(args: argparse.Namespace) -> int:
         image = mosaic([layout_rgb(layout) for layout in core.layouts[:count]], columns=5)
     else:
         env.reset(seed=args.seed)
-        image = rgb_array(core.world) if args.observation is None else coverage_rgb(core.world, core.observation)
+        image = (
+            rgb_array(core.world)
+            if args.observation is None
+            else coverage_rgb(core.world, core.observation)
+        )
     path = save_png(np.ascontiguousarray(image), args.out)
-    print(f"wrote {path} ({core.spec.name}" + (f", {core.observation.describe()})" if args.observation else ")"))
+    print(
+        f"wrote {path} ({core.spec.name}"
+        + (f", {core.observation.describe()})" if args.observation else ")")
+    )
     if args.ansi:
         from .render import ansi
 
@@ -98,7 +123,9 @@ def _config_from_args(args: argparse.Namespace):
         try:
             stop = get_spec(args.env).threshold if args.stop == "env" else float(args.stop)
         except ValueError:
-            raise ValueError(f"--stop takes a return to stop at, or no value, got {args.stop!r}") from None
+            raise ValueError(
+                f"--stop takes a return to stop at, or no value, got {args.stop!r}"
+            ) from None
     try:
         hyper = json.loads(args.hyperparams) if args.hyperparams else {}
     except json.JSONDecodeError as err:
@@ -117,6 +144,7 @@ def _config_from_args(args: argparse.Namespace):
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
         hyperparams=hyper,
+        vec=args.vec,
     )
 
 
@@ -139,7 +167,11 @@ def print_summary(summary: dict[str, Any], run_dir: Path) -> None:
         f"train {summary['train_steps_per_second']:.0f} steps/s  "
         f"evaluation {summary['eval_share']:.1%} of wall time  "
         f"steps to {summary['threshold']:g}: "
-        + ("never" if summary["steps_to_threshold"] is None else f"{summary['steps_to_threshold']:,.0f}")
+        + (
+            "never"
+            if summary["steps_to_threshold"] is None
+            else f"{summary['steps_to_threshold']:,.0f}"
+        )
     )
     for label, reason in summary.get("skipped_eval_envs", {}).items():
         console.print(f"[yellow]not evaluated on {label}[/]: {reason}")
@@ -170,8 +202,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         result = evaluate_run(args.run_dir, target, args.episodes, det, args.seed)
         per_agent = " ".join(f"{r:.1f}" for r in result.agent_returns)
         table.add_row(
-            target, str(len(result.lengths)), f"{result.mean_return:.2f}", per_agent,
-            f"{result.success_rate:.0%}", f"{result.hole_rate:.0%}", f"{result.collisions_per_episode:.2f}",
+            target,
+            str(len(result.lengths)),
+            f"{result.mean_return:.2f}",
+            per_agent,
+            f"{result.success_rate:.0%}",
+            f"{result.hole_rate:.0%}",
+            f"{result.collisions_per_episode:.2f}",
         )
     Console().print(table)
     return 0
@@ -197,8 +234,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("render", help="draw an environment (a pool: some of its mazes) to PNG")
     p.add_argument("env", help="registered name or layout file")
     p.add_argument("--out", required=True, help="PNG file to write")
-    p.add_argument("--observation", type=_observation, default=None,
-                   help=OBS_HELP + "; highlights what each agent observes")
+    p.add_argument(
+        "--observation",
+        type=_observation,
+        default=None,
+        help=OBS_HELP + "; highlights what each agent observes",
+    )
     p.add_argument("--n-agents", type=_positive, default=None)
     p.add_argument("--random-start", action="store_true")
     p.add_argument("--count", type=_positive, default=10, help="mazes shown for a pool")
@@ -212,27 +253,53 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--algo", choices=["ppo", "a2c"], default="ppo")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=_positive, default=1_000_000, help="step budget (default 1M)")
-    p.add_argument("--stop", nargs="?", const="env", default=None,
-                   help="stop once Validation Return reaches this (no value: the env's threshold)")
+    p.add_argument(
+        "--stop",
+        nargs="?",
+        const="env",
+        default=None,
+        help="stop once Validation Return reaches this (no value: the env's threshold)",
+    )
     p.add_argument("--n-envs", type=_positive, default=4)
     p.add_argument("--n-agents", type=_positive, default=None)
     p.add_argument("--random-start", action="store_true")
-    p.add_argument("--eval-env", action="append", default=None,
-                   help="evaluating env, repeatable (default: the registry's); e.g. Maze11, HoleyGrid:n_agents=4")
+    p.add_argument(
+        "--eval-env",
+        action="append",
+        default=None,
+        help="evaluating env, repeatable (default: the registry's), "
+        "e.g. Maze11, HoleyGrid:n_agents=4",
+    )
     p.add_argument("--eval-every", type=_positive, default=8192)
     p.add_argument("--eval-episodes", type=_positive, default=None)
-    p.add_argument("--hyperparams", default=None, help='JSON overrides, e.g. \'{"learning_rate": 1e-3}\'')
+    p.add_argument(
+        "--hyperparams", default=None, help="JSON overrides, e.g. '{\"learning_rate\": 1e-3}'"
+    )
     p.add_argument("--out", default="runs", help="folder for the run directory (default runs/)")
-    p.add_argument("--exact-out", dest="out_is_parent", action="store_false",
-                   help="use --out itself as the run directory")
+    p.add_argument(
+        "--exact-out",
+        dest="out_is_parent",
+        action="store_false",
+        help="use --out itself as the run directory",
+    )
+    p.add_argument(
+        "--vec",
+        choices=["supersuit", "native"],
+        default="supersuit",
+        help="vector env: supersuit's stack (reference) or the native one (same results, faster)",
+    )
     p.add_argument("--force", action="store_true", help="redo a finished run")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_train, out_is_parent=True)
 
     p = sub.add_parser("evaluate", help="evaluate a finished run on any envs")
     p.add_argument("run_dir")
-    p.add_argument("--env", action="append", required=True,
-                   help="env to evaluate on, repeatable: a name, a layout file, Name:n_agents=4")
+    p.add_argument(
+        "--env",
+        action="append",
+        required=True,
+        help="env to evaluate on, repeatable: a name, a layout file, Name:n_agents=4",
+    )
     p.add_argument("--episodes", type=_positive, default=None, help="default: the env's protocol")
     p.add_argument("--actions", dest="deterministic", choices=["greedy", "sampled"], default=None)
     p.add_argument("--seed", type=int, default=0)
@@ -244,20 +311,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=_positive, default=200_000, help="budget per run")
     p.set_defaults(func=cmd_demo)
 
-    _add_later_commands(sub)
+    from . import bench, report, sweep
+
+    for module in (sweep, report, bench):
+        module.add_parser(sub)
     return parser
-
-
-def _add_later_commands(sub: Any) -> None:
-    """sweep, report and bench live in their own modules; they register here if present."""
-    for module in ("sweep", "report", "bench"):
-        try:
-            mod = __import__(f"crop_marl.{module}", fromlist=["add_parser"])
-        except ModuleNotFoundError as err:
-            if err.name != f"crop_marl.{module}":
-                raise
-            continue
-        mod.add_parser(sub)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -175,7 +175,7 @@ class ObservationType:
         raise NotImplementedError
 
     def for_env(self, features: frozenset[int]) -> ObservationType:
-        """This type with any default that depends on the env (the cell codes it can hold) filled in."""
+        """This type with its env-dependent defaults (from the codes the env can hold) filled in."""
         return self
 
     def __call__(self, full_obs: NDArray[Any], space: Box | None = None, agent: Any = None):
@@ -300,7 +300,11 @@ class Object(ObservationType):
     }
 
     def __post_init__(self) -> None:
-        if not isinstance(self.eta, (int, np.integer)) or isinstance(self.eta, bool) or self.eta < 1:
+        if (
+            not isinstance(self.eta, (int, np.integer))
+            or isinstance(self.eta, bool)
+            or self.eta < 1
+        ):
             raise ValueError(f"eta must be an integer >= 1, got {self.eta!r}")
         if self.objects is not None:
             if isinstance(self.objects, str) or not self.objects:

@@ -36,13 +36,23 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200_000) -> list[dict]:
         options = run_config.target_options(EvalTarget(SHIFT))
         panels.append((f"{title} on {SHIFT}", options, action_map(sb3_policy(model), options)))
 
-    table = Table(title="CROP demo: train on HoleyGrid, evaluate on HoleyGridShift (paper: Table/Fig. 3)")
-    for col in ("method", "steps to 40", "Validation (HoleyGrid)", "Evaluation (HoleyGridShift)", "reaches goal"):
+    table = Table(
+        title="CROP demo: train on HoleyGrid, evaluate on HoleyGridShift (paper: Table/Fig. 3)"
+    )
+    for col in (
+        "method",
+        "steps to 40",
+        "Validation (HoleyGrid)",
+        "Evaluation (HoleyGridShift)",
+        "reaches goal",
+    ):
         table.add_column(col)
     for title, summary, shift in rows:
         table.add_row(
             title,
-            "never" if summary["steps_to_threshold"] is None else f"{summary['steps_to_threshold']:,.0f}",
+            "never"
+            if summary["steps_to_threshold"] is None
+            else f"{summary['steps_to_threshold']:,.0f}",
             f"{summary['final']['validation/return']:.0f}",
             f"{shift.mean_return:.0f}",
             "yes" if shift.success_rate == 1 else "no",

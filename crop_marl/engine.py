@@ -106,7 +106,7 @@ class GridWorld:
             r, c = pos[i] = target[i]
             cell = cells[r * cols + c]
             rewards[i] = STEP_REWARD
-            if cell == GOAL or cell == HOLE:
+            if cell in (GOAL, HOLE):
                 rewards[i] += GOAL_REWARD if cell == GOAL else HOLE_REWARD
                 events[i] = REACHED_GOAL if cell == GOAL else FELL_IN_HOLE
                 terminated[i] = True
@@ -154,7 +154,7 @@ class GridWorld:
         canvas[r, c] = self.base[r, c]
         self.positions[0] = (nr, nc)
         canvas[nr, nc] = AGENT  # the last observation shows where the agent ended
-        if cell == GOAL or cell == HOLE:
+        if cell in (GOAL, HOLE):
             self.alive[0] = False
             self.events[0] = REACHED_GOAL if cell == GOAL else FELL_IN_HOLE
             bonus = GOAL_REWARD if cell == GOAL else HOLE_REWARD

@@ -133,7 +133,9 @@ def _play(
 ) -> EvalResult:
     first = GridParallelEnv(**env_options)
     n_agents = first.core.n_agents
-    copies = [first] + [GridParallelEnv(**env_options) for _ in range(min(episodes, MAX_PARALLEL) - 1)]
+    copies = [first] + [
+        GridParallelEnv(**env_options) for _ in range(min(episodes, MAX_PARALLEL) - 1)
+    ]
     returns = np.zeros((episodes, n_agents))
     success = np.zeros((episodes, n_agents), dtype=bool)
     holes = np.zeros((episodes, n_agents), dtype=bool)
@@ -157,7 +159,7 @@ def _play(
         batch = np.stack([running[e][1][agent] for e, agent in keys])
         actions = policy(batch, deterministic)
         joint: dict[int, dict[str, int]] = {}
-        for (e, agent), a in zip(keys, actions):
+        for (e, agent), a in zip(keys, actions, strict=True):
             joint.setdefault(e, {})[agent] = int(a)
         for e in list(running):
             env, _ = running[e]

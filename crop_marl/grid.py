@@ -94,7 +94,9 @@ class Layout:
         return hash(self._key)
 
     def with_starts(self, starts: NDArray[np.int64] | Sequence[Sequence[int]]) -> Layout:
-        return Layout(self.grid.copy(), np.asarray(starts, dtype=np.int64).reshape(-1, 2), self.name)
+        return Layout(
+            self.grid.copy(), np.asarray(starts, dtype=np.int64).reshape(-1, 2), self.name
+        )
 
     def to_text(self, agents: bool = True) -> str:
         """The map as drawn, the inverse of :func:`parse_layout`."""

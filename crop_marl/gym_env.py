@@ -42,7 +42,9 @@ class GridEnv(gymnasium.Env):
         render_mode: str | None = None,
     ):
         if render_mode is not None and render_mode not in RENDER_MODES:
-            raise ValueError(f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}")
+            raise ValueError(
+                f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}"
+            )
         self.core = GridCore(env, observation, 1, max_steps, random_start)
         self.render_mode = render_mode
         self.observation_space = self.core.observation_space

@@ -16,7 +16,9 @@ from .render import layout_rgb
 NO_ACTION = -1
 
 
-def action_map(policy: Policy, env_options: dict[str, Any], layout_index: int = 0) -> NDArray[np.int64]:
+def action_map(
+    policy: Policy, env_options: dict[str, Any], layout_index: int = 0
+) -> NDArray[np.int64]:
     """(rows, cols) the greedy action of one agent started on each free cell; −1 elsewhere.
 
     The env is built with ``env_options`` but one agent, so every cell is seen alone.
@@ -26,7 +28,9 @@ def action_map(policy: Policy, env_options: dict[str, Any], layout_index: int = 
     cells = np.argwhere(layout.grid == FIELD)
     observations = []
     for cell in cells:
-        obs, _ = env.reset(seed=0, options={"starts": [cell.tolist()], "layout_index": layout_index})
+        obs, _ = env.reset(
+            seed=0, options={"starts": [cell.tolist()], "layout_index": layout_index}
+        )
         observations.append(obs["agent_0"])
     actions = policy(np.stack(observations), True)
     out = np.full(layout.shape, NO_ACTION, dtype=np.int64)
@@ -34,7 +38,9 @@ def action_map(policy: Policy, env_options: dict[str, Any], layout_index: int = 
     return out
 
 
-def plot_action_map(ax: Any, env_options: dict[str, Any], actions: NDArray[np.int64], title: str = "") -> None:
+def plot_action_map(
+    ax: Any, env_options: dict[str, Any], actions: NDArray[np.int64], title: str = ""
+) -> None:
     """Draw the grid with an arrow per free cell pointing along the chosen action."""
     from matplotlib.patches import Rectangle
 
@@ -45,8 +51,18 @@ def plot_action_map(ax: Any, env_options: dict[str, Any], actions: NDArray[np.in
     rows, cols = np.nonzero(actions != NO_ACTION)
     d = ACTIONS[actions[rows, cols]]
     # image rows grow downwards: an Up move (-1 row) is a +y arrow once y is flipped
-    ax.quiver(cols, rows, d[:, 1], -d[:, 0], color="#1f4e99", scale=1.6, scale_units="xy",
-              angles="uv", pivot="middle", width=0.012)
+    ax.quiver(
+        cols,
+        rows,
+        d[:, 1],
+        -d[:, 0],
+        color="#1f4e99",
+        scale=1.6,
+        scale_units="xy",
+        angles="uv",
+        pivot="middle",
+        width=0.012,
+    )
     for r, c in layout.starts:
         ax.add_patch(Rectangle((c - 0.5, r - 0.5), 1, 1, fill=False, edgecolor="#1f77b4", lw=2))
     ax.set_title(title, fontsize=9)
@@ -54,7 +70,9 @@ def plot_action_map(ax: Any, env_options: dict[str, Any], actions: NDArray[np.in
     ax.set_yticks([])
 
 
-def save_action_maps(panels: list[tuple[str, dict[str, Any], NDArray[np.int64]]], path: str | Path) -> Path:
+def save_action_maps(
+    panels: list[tuple[str, dict[str, Any], NDArray[np.int64]]], path: str | Path
+) -> Path:
     """One figure with a panel per (title, env_options, action map); written as PNG."""
     import matplotlib
 
@@ -62,7 +80,7 @@ def save_action_maps(panels: list[tuple[str, dict[str, Any], NDArray[np.int64]]]
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 2.8), squeeze=False)
-    for ax, (title, options, actions) in zip(axes[0], panels):
+    for ax, (title, options, actions) in zip(axes[0], panels, strict=True):
         plot_action_map(ax, options, actions, title)
     fig.tight_layout()
     path = Path(path)

@@ -16,7 +16,7 @@ obs, rewards, terminations, truncations, infos = env.step({a: 1 for a in env.age
 | argument | meaning | default |
 |---|---|---|
 | `env` | a registered name (`crop_marl.names()`) or a layout file path | `"HoleyGrid"` |
-| `observation` | `"full"`, `"radius"`, `"action"`, `"object"`, `"rad"`, a dict with parameters, a list | Full |
+| `observation` | `"full"`, `"radius"`, `"action"`, `"object"`, `"rad"`, a dict, a list | Full |
 | `n_agents` | agents on the grid (extra ones start on column 1) | the layout's `A` count |
 | `max_steps` | truncation limit | 100 (200 for 15×15 mazes) |
 | `random_start` | every agent starts on a random free cell at each reset | `False` |
@@ -25,7 +25,8 @@ obs, rewards, terminations, truncations, infos = env.step({a: 1 for a in env.age
 ## Observation
 
 Per agent, the chosen observation of its *full observation*: the grid of cell codes (0 Wall,
-1 Field, 2 the agent itself, 3 Goal, 4 Hole, 5 another agent). Full: `Box(0, 5, (rows, cols), int8)`;
+1 Field, 2 the agent itself, 3 Goal, 4 Hole, 5 another agent).
+Full: `Box(0, 5, (rows, cols), int8)`;
 each CROP has its own space (see `crop_marl.crop`).
 
 ## Action
@@ -93,7 +94,9 @@ class GridParallelEnv(ParallelEnv, EzPickle):
     ):
         EzPickle.__init__(self, env, observation, n_agents, max_steps, random_start, render_mode)
         if render_mode is not None and render_mode not in RENDER_MODES:
-            raise ValueError(f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}")
+            raise ValueError(
+                f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}"
+            )
         self.core = core = GridCore(env, observation, n_agents, max_steps, random_start)
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "name": env_id_name(core.spec.name)}
@@ -165,7 +168,8 @@ class GridParallelEnv(ParallelEnv, EzPickle):
 
     def __repr__(self) -> str:
         return (
-            f"GridParallelEnv({self.core.spec.name!r}, observation={self.core.observation.describe()!r}, "
+            f"GridParallelEnv({self.core.spec.name!r}, "
+            f"observation={self.core.observation.describe()!r}, "
             f"n_agents={self.core.n_agents})"
         )
 

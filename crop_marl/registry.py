@@ -123,7 +123,9 @@ def _spec_from_entry(name: str, entry: dict[str, Any]) -> EnvSpec:
         pool = dict(entry["pool"])
         unknown = set(pool) - POOL_KEYS
         if unknown:
-            raise LayoutError(where, f"unknown pool keys {sorted(unknown)}; known: {sorted(POOL_KEYS)}")
+            raise LayoutError(
+                where, f"unknown pool keys {sorted(unknown)}; known: {sorted(POOL_KEYS)}"
+            )
         exclude = pool.pop("exclude", None)
         excluded = get_spec(exclude).layouts[0] if exclude else None
         layouts = maze_pool(exclude=excluded, **pool)

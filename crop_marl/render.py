@@ -1,4 +1,4 @@
-"""Pictures of the grid: text, RGB arrays, observation coverage (the paper's Figure 1) and PNG files."""
+"""Pictures of the grid: text, RGB arrays, observation coverage (paper's Figure 1), PNG files."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from .crop import Action, Composed, ObservationType, Object, Radius
+from .crop import Action, Composed, Object, ObservationType, Radius
 from .engine import GridWorld
 from .grid import CHARS, FIELD, GOAL, HOLE, WALL, Layout
 
@@ -77,7 +77,9 @@ def rgb_array(world: GridWorld, tile: int = TILE) -> NDArray[np.uint8]:
     return img
 
 
-def coverage(obs_type: ObservationType, full_obs: NDArray[np.int8], pos: tuple[int, int]) -> NDArray[np.bool_]:
+def coverage(
+    obs_type: ObservationType, full_obs: NDArray[np.int8], pos: tuple[int, int]
+) -> NDArray[np.bool_]:
     """(rows, cols) True where the observation of the agent at ``pos`` reads the grid."""
     rows, cols = full_obs.shape
     mask = np.zeros((rows, cols), dtype=bool)
@@ -125,7 +127,9 @@ def coverage_rgb(
     return img.astype(np.uint8)
 
 
-def mosaic(images: Sequence[NDArray[np.uint8]], columns: int = 5, gap: int = 6) -> NDArray[np.uint8]:
+def mosaic(
+    images: Sequence[NDArray[np.uint8]], columns: int = 5, gap: int = 6
+) -> NDArray[np.uint8]:
     """Equal-sized images side by side in rows of ``columns``, on white."""
     h, w, _ = images[0].shape
     n_rows = -(-len(images) // columns)

@@ -217,7 +217,15 @@ def _algo_parameters(algo: str) -> set[str]:
     from stable_baselines3 import A2C, PPO
 
     cls = {"ppo": PPO, "a2c": A2C}[algo]
-    return set(inspect.signature(cls.__init__).parameters) - {"self", "policy", "env", "seed", "device", "verbose", "_init_setup_model"}
+    return set(inspect.signature(cls.__init__).parameters) - {
+        "self",
+        "policy",
+        "env",
+        "seed",
+        "device",
+        "verbose",
+        "_init_setup_model",
+    }
 
 
 def _obs_label(obs: ObservationType) -> str:
@@ -235,7 +243,15 @@ def _without_augmentation(obs: ObservationType) -> ObservationType:
 
 
 def versions() -> dict[str, str]:
-    pkgs = ["crop-marl", "numpy", "torch", "stable-baselines3", "supersuit", "pettingzoo", "gymnasium"]
+    pkgs = [
+        "crop-marl",
+        "numpy",
+        "torch",
+        "stable-baselines3",
+        "supersuit",
+        "pettingzoo",
+        "gymnasium",
+    ]
     out = {"python": platform.python_version(), "platform": platform.platform()}
     for pkg in pkgs:
         try:
@@ -269,7 +285,10 @@ def _check_space(model_space: Any, env_space: Any, label: str) -> str | None:
     """None when a policy for ``model_space`` can act on ``env_space``, else the reason."""
     if model_space.shape != env_space.shape:
         return f"{label}: observation shape {env_space.shape} != the policy's {model_space.shape}"
-    if not (np.array_equal(model_space.low, env_space.low) and np.array_equal(model_space.high, env_space.high)):
+    if not (
+        np.array_equal(model_space.low, env_space.low)
+        and np.array_equal(model_space.high, env_space.high)
+    ):
         return f"{label}: observation bounds differ from the policy's"
     return None
 
@@ -379,7 +398,9 @@ def steps_to_threshold(rows: list[dict[str, float]], key: str, threshold: float)
     return None
 
 
-def train(config: RunConfig, run_dir: str | Path, progress_bar: bool = False, force: bool = False) -> dict[str, Any]:
+def train(
+    config: RunConfig, run_dir: str | Path, progress_bar: bool = False, force: bool = False
+) -> dict[str, Any]:
     """Train one run into ``run_dir`` and return its summary.
 
     A finished ``run_dir`` (with ``done``) is left alone and its summary returned, unless
@@ -440,7 +461,9 @@ def train(config: RunConfig, run_dir: str | Path, progress_bar: bool = False, fo
         "train_steps_per_second": model.num_timesteps / max(wall - callback.eval_seconds, 1e-9),
         "stopped_early": callback.stopped_early,
         "threshold": spec.threshold,
-        "steps_to_threshold": steps_to_threshold(callback.rows, "validation/return", spec.threshold),
+        "steps_to_threshold": steps_to_threshold(
+            callback.rows, "validation/return", spec.threshold
+        ),
         "final": {k: v for k, v in final.items() if "/" in k},
         "skipped_eval_envs": callback.skipped,
     }

@@ -17,7 +17,9 @@ from crop_marl.train import RunConfig, load_run, train
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+    )
     parser.add_argument("run_dir", nargs="?", default=None)
     parser.add_argument("--env", default="HoleyGrid_2a")
     parser.add_argument("--n-agents", type=int, default=None)
@@ -31,8 +33,9 @@ def main() -> None:
         train(config, run_dir, progress_bar=True)
     config, model = load_run(run_dir)
 
-    env = crop_marl.env(args.env, observation=config.eval_observation(), n_agents=args.n_agents,
-                        render_mode="ansi")
+    env = crop_marl.env(
+        args.env, observation=config.eval_observation(), n_agents=args.n_agents, render_mode="ansi"
+    )
     env.reset(seed=args.seed)
     print(env.render())
     returns = {agent: 0.0 for agent in env.possible_agents}

@@ -20,9 +20,13 @@ SHORT = ["hole_shift_2a/*", "agents_1_to_2_4/*", "size_Maze7/*"]
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+    )
     parser.add_argument("--out", default="runs/multi_agent_short")
-    parser.add_argument("--full", action="store_true", help="every experiment, every seed, full budgets")
+    parser.add_argument(
+        "--full", action="store_true", help="every experiment, every seed, full budgets"
+    )
     args = parser.parse_args()
     sweep = ["sweep", str(SPEC), "--out", args.out]
     if not args.full:

@@ -1,6 +1,6 @@
 """Quickstart: the three views of one environment, a CROP, and a short training run.
 
-    python examples/quickstart.py            # about a minute on 2 cores
+python examples/quickstart.py            # about a minute on 2 cores
 """
 
 from __future__ import annotations
@@ -36,7 +36,8 @@ def main() -> None:
     summary = train(config, f"runs/quickstart/{config.run_name}", progress_bar=True)
     shift = evaluate_run(f"runs/quickstart/{config.run_name}", "HoleyGridShift")
     print(
-        f"trained {summary['steps']:,} steps: Validation {summary['final']['validation/return']:.0f}, "
+        f"trained {summary['steps']:,} steps: "
+        f"Validation {summary['final']['validation/return']:.0f}, "
         f"HoleyGridShift {shift.mean_return:.0f}"
     )
 

@@ -31,4 +31,7 @@ def test_two_agent_radius_learns_holey_grid(tmp_path):
     alone = evaluate_run(tmp_path / "run", "HoleyGrid_2a:n_agents=1")
     crowd = evaluate_run(tmp_path / "run", "HoleyGrid_2a:n_agents=4")
     assert alone.returns.shape == (1, 1) and crowd.returns.shape == (1, 4)
-    assert json.loads((tmp_path / "run" / "config.json").read_text())["config"]["env"] == "HoleyGrid_2a"
+    assert (
+        json.loads((tmp_path / "run" / "config.json").read_text())["config"]["env"]
+        == "HoleyGrid_2a"
+    )
