@@ -5,7 +5,9 @@ import gymnasium, crop_marl
 env = gymnasium.make("crop_marl/Mazes7-v0", observation="radius")
 ```
 Arguments, observation, action, rewards and infos are those of the PettingZoo form
-(:mod:`crop_marl.parallel_env`) with one agent.
+(:mod:`crop_marl.parallel_env`) with one agent. The ids are registered with the env's step limit
+as ``max_episode_steps``; to raise it pass both: ``make(id, max_steps=150, max_episode_steps=150)``
+(Gymnasium's TimeLimit would otherwise cut the episode at the registered limit).
 """
 
 from __future__ import annotations

@@ -283,6 +283,32 @@ def experiment_table(
     return rows
 
 
+CLAIMS_INTRO = (
+    "Each claim is checked on the finished runs by the rule in *Checked as* (thresholds are "
+    "named constants in `crop_marl/claims.py`). *Final* is the mean over seeds of each run's "
+    "last evaluation (for early-stopped runs, the evaluation at which they stopped); *steps "
+    "to 40* is the median over seeds of the first evaluation with Validation Return ≥ 40, "
+    "a run that never got there counting as never. A claim is *not run* when its experiment "
+    "or one of its methods has no finished run."
+)
+
+
+def not_evaluable(methods: dict[str, list[RunData]]) -> list[str]:
+    """Lines naming the evaluations a run could not make (its observation does not fit the env)."""
+    lines = []
+    for method in order_methods(list(methods)):
+        skipped: dict[str, str] = {}
+        for run in methods[method]:
+            skipped.update(run.summary.get("skipped_eval_envs", {}))
+        if skipped:
+            reasons = "; ".join(sorted(set(skipped.values())))
+            lines.append(
+                f"- **{label(method)} cannot be evaluated on {', '.join(sorted(skipped))}** "
+                f"(shown as —): {reasons}."
+            )
+    return [*lines, ""] if lines else []
+
+
 def claims_table(results: list[ClaimResult]) -> list[str]:
     rows = [
         "| Claim | The paper | Checked as | Paper's numbers | Measured | Verdict |",
@@ -410,8 +436,11 @@ def build_report(
     out: str | Path | None = None,
     heatmap_runs: Sequence[str | Path] | None = None,
     heatmaps: bool = True,
+    claims: bool = True,
 ) -> Path:
     """Write the report of the runs under ``root`` into ``out`` (default ``root/report``).
+
+    ``claims=False`` leaves out the paper's claims (for experiments that are not the paper's).
 
     Returns:
         The path of report.md.
@@ -438,18 +467,16 @@ def build_report(
         f"not). Made {time.strftime('%Y-%m-%d %H:%M')} by crop-marl {__version__} from the run "
         "directories alone (config.json, metrics.csv, summary.json, model.zip).",
         "",
-        "## The paper's claims",
-        "",
-        "Each claim is checked on the finished runs by the rule in *Checked as* (thresholds are "
-        "named constants in `crop_marl/claims.py`). *Final* is the mean over seeds of each run's "
-        "last evaluation (for early-stopped runs, the evaluation at which they stopped); *steps "
-        "to 40* is the median over seeds of the first evaluation with Validation Return ≥ 40, "
-        "a run that never got there counting as never. A claim is *not run* when its experiment "
-        "or one of its methods has no finished run.",
-        "",
-        *claims_table(results),
-        "",
     ]
+    if claims:
+        md += [
+            "## The paper's claims",
+            "",
+            CLAIMS_INTRO,
+            "",
+            *claims_table(results),
+            "",
+        ]
     notes: list[str] = []
     for experiment in _experiment_order(root, list(grouped)):
         methods = grouped[experiment]
@@ -471,6 +498,7 @@ def build_report(
             "",
             *experiment_table(methods, unfinished.get(experiment, {})),
             "",
+            *not_evaluable(methods),
         ]
         if heatmaps and not heatmap_runs:
             path, n = experiment_heatmaps(
@@ -534,7 +562,11 @@ def cmd_report(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     path = build_report(
-        args.dir, args.out, heatmap_runs=args.heatmap, heatmaps=not args.no_heatmaps
+        args.dir,
+        args.out,
+        heatmap_runs=args.heatmap,
+        heatmaps=not args.no_heatmaps,
+        claims=not args.no_claims,
     )
     console = Console()
     console.print(f"wrote {path}")
@@ -565,6 +597,11 @@ def add_parser(subparsers: Any) -> None:
     )
     p.add_argument(
         "--no-heatmaps", action="store_true", help="skip the heatmaps (no model loading)"
+    )
+    p.add_argument(
+        "--no-claims",
+        action="store_true",
+        help="leave out the paper's claims (for experiments that are not the paper's)",
     )
     p.set_defaults(func=cmd_report)
 

@@ -205,7 +205,8 @@ def _context(start: bool = False) -> Any:
     if "forkserver" in multiprocessing.get_all_start_methods():
         ctx = multiprocessing.get_context("forkserver")
         # imported once in the server; every worker forked from it starts without the ~4 s import
-        ctx.set_forkserver_preload(["crop_marl.sweep", "crop_marl.train"])
+        # torch._dynamo is imported by the first Adam step (~1.3 s a run) unless preloaded here
+        ctx.set_forkserver_preload(["crop_marl.sweep", "crop_marl.train", "torch._dynamo"])
         if start:
             from multiprocessing import forkserver
 

@@ -117,6 +117,9 @@ class TeamMonitor(VecMonitor):
     when all its slots are done at once (with :class:`KeepEndedAgents`, exactly when the env's
     episode ends); its ``info["episode"]`` (on the group's first slot) then holds the mean return
     over the agents ``r``, the length in env steps ``l``, and the time ``t``.
+
+    SB3's ``evaluate_policy`` and ``EvalCallback`` wait for an episode on every slot, so on a
+    multi-agent vec env they never return: evaluate with :mod:`crop_marl.evaluate` instead.
     """
 
     def __init__(self, venv: Any, agents_per_env: int):

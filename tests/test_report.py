@@ -256,3 +256,23 @@ def test_rliable_statistics_when_it_is_installed(sweep_dir, monkeypatch):
 def test_report_cli_errors(tmp_path, capsys):
     assert main(["report", str(tmp_path)]) == 2
     assert "no run directories" in capsys.readouterr().err
+
+
+def test_report_without_claims_and_with_evaluations_a_policy_cannot_make(tmp_path):
+    # A Full policy of Maze7 cannot act on Maze9: the report names the evaluation and why.
+    root = tmp_path / "sweep"
+    for observation in ("full", "radius"):
+        config = RunConfig(
+            env="Maze7",
+            observation=observation,
+            eval_envs=["Maze9"],
+            eval_episodes=2,
+            **{k: v for k, v in TINY.items() if k != "env"},
+        )
+        train(config, root / "size" / config.run_name)
+    out = tmp_path / "r"
+    assert main(["report", str(root), "--out", str(out), "--no-claims", "--no-heatmaps"]) == 0
+    md = (out / "report.md").read_text()
+    assert "The paper's claims" not in md
+    assert "cannot be evaluated on Maze9" in md and "(9, 9) != the policy's (7, 7)" in md
+    assert "Radius CROP (PPO) cannot" not in md and "Radius CROP cannot" not in md
