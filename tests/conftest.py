@@ -4,12 +4,24 @@ custom layouts as specs, and an independent shortest-path walker."""
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
+import torch
 
 from crop_marl.grid import parse_layout
 from crop_marl.registry import EnvSpec
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _one_torch_thread() -> Iterator[None]:
+    """Torch at one thread, as runs use it: faster for these small networks, and reproducible."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
 
 # The maps exactly as DESIGN.md draws them (rows top to bottom).
 DESIGN_LAYOUTS: dict[str, list[str]] = {

@@ -13,7 +13,7 @@ HoleyGrid (agent_0 at (1, 1); HoleyGrid_2a adds agent_1 at (2, 1)), rows and col
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -27,14 +27,6 @@ from crop_marl.registry import Protocol, get_spec
 UP, RIGHT, DOWN, LEFT = range(4)
 AGENT = 2
 FULL = {"env": "HoleyGrid", "observation": "full"}
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread() -> Iterator[None]:
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def by_cell(rule: Callable[[int, int], int]) -> evaluate.Policy:

@@ -9,7 +9,6 @@ from __future__ import annotations
 import csv
 import json
 import shutil
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -33,14 +32,6 @@ from crop_marl.vec import make_vec_env
 
 TINY = {"n_envs": 2, "hyperparams": {"n_steps": 256}}  # 512 SB3 steps a rollout
 METRICS = ("return", "success", "holes", "collisions", "length")
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread() -> Iterator[None]:
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def read_metrics(run_dir: Path) -> list[dict[str, str]]:

@@ -16,13 +16,11 @@ the fix can go). Layout of HoleyGrid (and of HoleyGrid_2a, whose agent_1 starts 
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 import pytest
 import supersuit
-import torch
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 from stable_baselines3 import PPO
 from stable_baselines3.common.evaluation import evaluate_policy
@@ -34,14 +32,6 @@ from crop_marl.vec import KeepEndedAgents, SeededSB3VecEnv, TeamMonitor, make_ve
 
 UP, RIGHT, DOWN, LEFT = range(4)
 AGENT = 2
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread() -> Iterator[None]:
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def plain_sb3(par: Any, n_envs: int = 2) -> Any:
