@@ -9,14 +9,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from .crop import parse_observation_arg, valid_observations
+from .crop import make_observation, parse_observation_arg
 
 
 def _observation(text: str) -> Any:
     try:
         spec = parse_observation_arg(text)
-        from .crop import make_observation
-
         make_observation(spec)
     except ValueError as err:
         raise argparse.ArgumentTypeError(str(err)) from None
@@ -30,10 +28,7 @@ def _positive(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
     if value < 1 or value != int(value):  # 2e5 is fine, 1.5 is not
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    value = int(value)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
+    return int(value)
 
 
 OBS_HELP = (
@@ -335,4 +330,4 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-__all__ = ["main", "build_parser", "valid_observations"]
+__all__ = ["main", "build_parser"]
