@@ -64,9 +64,10 @@ VEC_COPIES = 4
 EVAL_ENV = "Mazes7"
 EVAL_BUDGET = 200_000
 BACKENDS = ("supersuit", "native")  # crop_marl.vec.BACKENDS, without importing SB3 for the CLI
+FAST = "native_fast_torch"  # the native vec env with RunConfig.fast_torch
 VEC_KEYS = {"supersuit": "supersuit_path", "native": "native"}
 
-TARGETS: dict[str, tuple[str, float]] = {
+TARGETS: dict[str, tuple[str, float]] = {  # key: (what, the least value that meets it)
     **{
         f"env.parallel.HoleyGrid.{o}": (f"parallel HoleyGrid {o}", 150e3 if o == "full" else 100e3)
         for o in OBS
@@ -75,6 +76,10 @@ TARGETS: dict[str, tuple[str, float]] = {
     **{f"env.aec.HoleyGrid.{o}": (f"AEC HoleyGrid {o}", 50e3) for o in OBS},
     f"env.parallel.{MULTI_ENV}.radius": ("4-agent HoleyGrid radius (env steps)", 50e3),
     **{f"train_ratio_to_ceiling.{o}": (f"PPO {o}, native vec / ceiling", 0.95) for o in OBS},
+    "sweep_scaling": ("sweep, 2 workers / 1 worker", 1.8),
+}
+AT_MOST_TARGETS: dict[str, tuple[str, float]] = {  # key: (what, the most value that meets it)
+    f"eval_share.{EVAL_ENV}_projected_200k": (f"evaluation share, {EVAL_ENV} 200k run", 0.10),
 }
 
 
@@ -377,15 +382,22 @@ def bench_train(budget: Budget) -> dict[str, float]:
                 env = GridParallelEnv("HoleyGrid", observation=obs)
                 space, max_steps = env.observation_space("agent_0"), env.core.max_steps
                 options = {"env": "HoleyGrid", "observation": obs}
-                makers: dict[str, Callable[[], Any]] = {
-                    "ceiling": lambda sp=space, ms=max_steps: _ceiling_vec(sp, ms),
-                    **{b: (lambda b=b, o=options: _make_project_vec(o, b)) for b in BACKENDS},
+                makers: dict[str, tuple[Callable[[], Any], bool]] = {
+                    "ceiling": (lambda sp=space, ms=max_steps: _ceiling_vec(sp, ms), False),
+                    **{
+                        b: (lambda b=b, o=options: _make_project_vec(o, b), False) for b in BACKENDS
+                    },
+                    # what crop-marl train runs with --vec native (fast_torch is its default)
+                    FAST: (lambda o=options: _make_project_vec(o, "native"), True),
                 }
                 order = list(makers) if rnd % 2 == 0 else list(reversed(makers))
-                runs = {name: _train_sample(makers[name], budget) for name in order}
+                runs = {name: _train_sample(*makers[name], budget) for name in order}
                 ceiling = runs["ceiling"]
                 for name, run in runs.items():
                     samples.setdefault(f"train.{name}.{obs}", []).append(run.rate)
+                samples.setdefault(f"train_ratio_to_ceiling_{FAST}.{obs}", []).append(
+                    runs[FAST].rate / ceiling.rate
+                )
                 for backend in BACKENDS:
                     suffix = "" if backend == "native" else "_supersuit"
                     ratio = runs[backend].rate / ceiling.rate
@@ -411,11 +423,15 @@ class _TrainRun:
     rollout_seconds: float  # of which collecting rollouts
 
 
-def _train_sample(make_venv: Callable[[], Any], budget: Budget) -> _TrainRun:
+def _train_sample(make_venv: Callable[[], Any], fast_torch: bool, budget: Budget) -> _TrainRun:
     from stable_baselines3 import PPO
+
+    from .train import distribution_checks, use_fused_adam
 
     venv = make_venv()
     model = PPO("MlpPolicy", venv, seed=0, device="cpu", verbose=0, **budget.train_hyper)
+    if fast_torch:
+        use_fused_adam(model.policy)
     collect = model.collect_rollouts
     rollout = 0.0
 
@@ -429,7 +445,8 @@ def _train_sample(make_venv: Callable[[], Any], budget: Budget) -> _TrainRun:
 
     model.collect_rollouts = timed_collect  # type: ignore[method-assign]
     t0 = _cpu()
-    model.learn(total_timesteps=budget.train_steps)
+    with distribution_checks(not fast_torch):
+        model.learn(total_timesteps=budget.train_steps)
     took = _cpu() - t0
     venv.close()
     return _TrainRun(model.num_timesteps / took, took, rollout)
@@ -634,6 +651,18 @@ def run_bench(
         for key, (what, target) in TARGETS.items()
         if key in result
     }
+    result["targets"].update(
+        {
+            key: {
+                "what": what,
+                "target": target,
+                "value": result[key],
+                "met": result[key] <= target,
+            }
+            for key, (what, target) in AT_MOST_TARGETS.items()
+            if key in result
+        }
+    )
     return result
 
 
@@ -694,10 +723,11 @@ def print_tables(result: dict[str, Any], console: Any = None) -> None:
         table = Table(
             title="PPO on HoleyGrid (timesteps/s) and ratios to the do-nothing ceiling",
             caption="ratio: whole learn(); rollout ratio: only the rollout phases' difference "
-            "charged to the env (ss = supersuit)",
+            "charged to the env (ss = supersuit); native+fast_torch: crop-marl's training path "
+            "(fused Adam, no distribution checks) against the same SB3-default ceiling",
         )
         columns = ["obs", "ceiling", "supersuit", "native", "ss ratio", "native ratio"]
-        columns += ["ss rollout ratio", "native rollout ratio"]
+        columns += ["ss rollout ratio", "native rollout ratio", "native+fast_torch ratio"]
         for col in columns:
             table.add_column(col, justify="right" if col != "obs" else "left")
         for obs in OBS:
@@ -708,6 +738,7 @@ def print_tables(result: dict[str, Any], console: Any = None) -> None:
                 *(f"{result[f'train.{b}.{obs}']:,.0f}" for b in BACKENDS),
                 *(f"{result[f'train_ratio_to_ceiling{suffix[b]}.{obs}']:.3f}" for b in BACKENDS),
                 *(f"{result[f'train_rollout_ratio.{b}.{obs}']:.3f}" for b in BACKENDS),
+                f"{result[f'train_ratio_to_ceiling_{FAST}.{obs}']:.3f}",
             )
         console.print(table)
         console.print(
@@ -736,12 +767,12 @@ def print_tables(result: dict[str, Any], console: Any = None) -> None:
         table = Table(title="targets")
         for col in ("target", "figure", "needed", "met"):
             table.add_column(col)
-        for t in result["targets"].values():
+        for key, t in result["targets"].items():
             fmt = (lambda v: f"{v:.3f}") if t["target"] < 10 else _rate
             table.add_row(
                 t["what"],
                 fmt(t["value"]),
-                fmt(t["target"]),
+                ("≤ " if key in AT_MOST_TARGETS else "≥ ") + fmt(t["target"]),
                 "[green]yes[/]" if t["met"] else "[red]no[/]",
             )
         console.print(table)

@@ -140,6 +140,7 @@ def _config_from_args(args: argparse.Namespace):
         eval_episodes=args.eval_episodes,
         hyperparams=hyper,
         vec=args.vec,
+        fast_torch=args.fast_torch,
     )
 
 
@@ -282,6 +283,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["supersuit", "native"],
         default="supersuit",
         help="vector env: supersuit's stack (reference) or the native one (same results, faster)",
+    )
+    p.add_argument(
+        "--no-fast-torch",
+        dest="fast_torch",
+        action="store_false",
+        help="train with torch's default Adam loop and distribution argument checks (the same "
+        "algorithm, ~25%% slower)",
     )
     p.add_argument("--force", action="store_true", help="redo a finished run")
     p.add_argument("--no-progress", action="store_true")

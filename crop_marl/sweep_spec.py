@@ -59,7 +59,7 @@ _POSITIVE_INT = (
     "n_agents",
     "max_steps",
 )
-_BOOL = ("random_start", "eval_deterministic", "rad_eval_augment")
+_BOOL = ("random_start", "eval_deterministic", "rad_eval_augment", "fast_torch")
 
 
 class SpecError(ValueError):

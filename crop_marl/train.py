@@ -17,6 +17,7 @@ its evaluating envs, with each env's protocol (holey grids: one greedy episode; 
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -24,6 +25,7 @@ import os
 import platform
 import shutil
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -109,6 +111,9 @@ class RunConfig:
         threads: torch threads (1 is fastest for these small networks).
         vec: vector-env backend, ``"supersuit"`` (the reference stack) or ``"native"`` (same
             results, faster); see :func:`crop_marl.vec.make_vec_env`.
+        fast_torch: the same algorithm, about 25% faster (PPO): torch's fused Adam kernel and no
+            argument checks in ``torch.distributions``; see :func:`use_fused_adam` and
+            :func:`distribution_checks`.
     """
 
     env: str = "HoleyGrid"
@@ -129,6 +134,7 @@ class RunConfig:
     hyperparams: dict[str, Any] = field(default_factory=dict)
     threads: int = 1
     vec: str = "supersuit"
+    fast_torch: bool = True
 
     def validate(self) -> None:
         """Raises ValueError naming the first bad field."""
@@ -138,6 +144,8 @@ class RunConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if not isinstance(self.fast_torch, bool):
+            raise ValueError(f"fast_torch must be true or false, got {self.fast_torch!r}")
         if self.vec not in BACKENDS:
             raise ValueError(f"vec must be one of {BACKENDS}, got {self.vec!r}")
         if not isinstance(self.hyperparams, dict):
@@ -226,6 +234,45 @@ def _algo_parameters(algo: str) -> set[str]:
         "verbose",
         "_init_setup_model",
     }
+
+
+def use_fused_adam(policy: Any) -> bool:
+    """Rebuild ``policy.optimizer`` with torch's fused kernel if it is a fresh Adam; say if it did.
+
+    Fused Adam is the same update as torch's default per-tensor loop, done in one kernel; with the
+    tiny networks here that loop's per-tensor dispatch is a large share of a PPO update. The new
+    optimizer takes every setting of the old one (SB3's eps = 1e-5 included), so it must be called
+    before the first step. A2C's RMSprop has no fused kernel (its ``foreach`` variant measured no
+    faster), so A2C keeps its optimizer.
+    """
+    import torch
+
+    optimizer = policy.optimizer
+    if type(optimizer) is not torch.optim.Adam or optimizer.defaults.get("fused"):
+        return False
+    if optimizer.state or optimizer.defaults.get("differentiable"):
+        return False
+    settings = {k: v for k, v in optimizer.defaults.items() if k != "foreach"}
+    policy.optimizer = torch.optim.Adam(policy.parameters(), **{**settings, "fused": True})
+    return True
+
+
+@contextlib.contextmanager
+def distribution_checks(enabled: bool) -> Iterator[None]:
+    """Turn ``torch.distributions`` argument checks on or off for the block, then restore them.
+
+    The checks validate every action distribution's logits on each forward pass (~10% of PPO's
+    time here). Without them a diverging run still fails loudly: sampling from NaN logits raises
+    in ``torch.multinomial`` during the next rollout (tested).
+    """
+    from torch.distributions import Distribution
+
+    previous = Distribution._validate_args
+    Distribution.set_default_validate_args(enabled)
+    try:
+        yield
+    finally:
+        Distribution.set_default_validate_args(previous)
 
 
 def _obs_label(obs: ObservationType) -> str:
@@ -439,10 +486,13 @@ def train(
     venv = make_vec_env(config.env_options(), config.n_envs, config.seed, backend=config.vec)
     algo = {"ppo": PPO, "a2c": A2C}[config.algo]
     model = algo("MlpPolicy", venv, seed=config.seed, device="cpu", verbose=0, **config.hyperparams)
+    if config.fast_torch:
+        use_fused_adam(model.policy)
     model.set_logger(configure(str(run_dir / "tb"), ["tensorboard"]))
     callback = ProtocolEval(config, run_dir, model.observation_space)
     t0 = time.perf_counter()
-    model.learn(total_timesteps=config.steps, callback=callback, progress_bar=progress_bar)
+    with distribution_checks(not config.fast_torch):
+        model.learn(total_timesteps=config.steps, callback=callback, progress_bar=progress_bar)
     wall = time.perf_counter() - t0
     tmp_model = run_dir / ".model.tmp.zip"
     model.save(tmp_model)

@@ -34,6 +34,8 @@ def expected_keys() -> set[str]:
             f"train_ratio_to_ceiling_supersuit.{obs}",
             f"train_rollout_ratio.native.{obs}",
             f"train_rollout_ratio.supersuit.{obs}",
+            f"train.native_fast_torch.{obs}",
+            f"train_ratio_to_ceiling_native_fast_torch.{obs}",
         }
     keys |= {
         "train_profile.obs_to_float_us",
@@ -56,7 +58,7 @@ def check_result(result: dict) -> None:
     meta = result["meta"]
     assert meta["mode"] in ("quick", "full", "smoke")
     assert {"timer", "statistic", "cpu_count", "load_average_start", "versions"} <= set(meta)
-    assert set(result["targets"]) == set(bench.TARGETS)
+    assert set(result["targets"]) == set(bench.TARGETS) | set(bench.AT_MOST_TARGETS)
     for target in result["targets"].values():
         assert set(target) == {"what", "target", "value", "met"}
     json.dumps(result)  # every value is plain JSON

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from stable_baselines3 import PPO
+from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.logger import Logger
 
 import crop_marl.train as train_module
@@ -23,10 +23,12 @@ from crop_marl.train import (
     EvalTarget,
     ProtocolEval,
     RunConfig,
+    distribution_checks,
     evaluate_run,
     is_finished,
     load_run,
     train,
+    use_fused_adam,
 )
 from crop_marl.vec import make_vec_env
 
@@ -340,6 +342,7 @@ def test_default_object_observation_grows_with_other_agents(tmp_path: Path) -> N
         ("observation", "nosuch", "unknown observation type 'nosuch'"),
         ("eval_envs", ["HoleyGrid:foo=1"], "options are n_agents=N and random_start=0|1"),
         ("eval_envs", ["Nope"], "unknown environment 'Nope'"),
+        ("fast_torch", "yes", "fast_torch must be true or false"),
     ],
 )
 def test_bad_config_fails_before_anything_is_written(
@@ -367,6 +370,69 @@ def test_eval_target_parsing() -> None:
     for bad in ("HoleyGrid:n_agents=x", "HoleyGrid:foo=1", {"env": "Maze7", "x": 1}, {}):
         with pytest.raises(ValueError, match="eval env"):
             EvalTarget.parse(bad)
+
+
+# --- fast_torch: the same algorithm, faster ----------------------------------------------------
+
+
+def _ppo_parameters_after(updates: int, fast_torch: bool) -> torch.Tensor:
+    venv = make_vec_env({"env": "HoleyGrid", "observation": "radius"}, 2, seed=0, backend="native")
+    model = PPO("MlpPolicy", venv, seed=0, device="cpu", n_steps=64, batch_size=32)
+    if fast_torch:
+        assert use_fused_adam(model.policy)
+    with distribution_checks(not fast_torch):
+        model.learn(total_timesteps=updates * 128)
+    return torch.nn.utils.parameters_to_vector(model.policy.parameters()).detach()
+
+
+def test_fast_torch_trains_the_same_parameters_to_float_rounding() -> None:
+    reference = _ppo_parameters_after(4, fast_torch=False)
+    fast = _ppo_parameters_after(4, fast_torch=True)
+    assert not torch.equal(reference, _ppo_parameters_after(3, fast_torch=False))  # it trains
+    # 4 updates x 10 epochs x 4 minibatches of Adam steps: only rounding apart (measured ~1e-7;
+    # dropping SB3's eps = 1e-5 for torch's 1e-8 instead moves them by ~1e-2)
+    assert torch.allclose(reference, fast, rtol=0, atol=1e-5)
+
+
+def test_fused_adam_keeps_every_setting_and_leaves_other_optimizers() -> None:
+    venv = make_vec_env({"env": "HoleyGrid", "observation": "full"}, 2, seed=0)
+    ppo = PPO("MlpPolicy", venv, seed=0, device="cpu", learning_rate=1e-3)
+    before = dict(ppo.policy.optimizer.defaults)
+    assert use_fused_adam(ppo.policy)
+    after = ppo.policy.optimizer.defaults
+    assert after["fused"] is True and after["eps"] == 1e-5 == before["eps"]
+    assert {k: v for k, v in after.items() if k not in ("fused", "foreach")} == {
+        k: v for k, v in before.items() if k not in ("fused", "foreach")
+    }
+    assert not use_fused_adam(ppo.policy)  # already fused
+    a2c = A2C("MlpPolicy", venv, seed=0, device="cpu")
+    rmsprop = a2c.policy.optimizer
+    assert not use_fused_adam(a2c.policy) and a2c.policy.optimizer is rmsprop
+
+
+def test_distribution_checks_are_restored_and_a_diverged_run_still_fails() -> None:
+    from torch.distributions import Distribution
+
+    default = Distribution._validate_args
+    venv = make_vec_env({"env": "HoleyGrid", "observation": "radius"}, 2, seed=0, backend="native")
+    model = PPO("MlpPolicy", venv, seed=0, device="cpu", n_steps=64, batch_size=32)
+    with torch.no_grad():
+        for parameter in model.policy.action_net.parameters():
+            parameter.fill_(float("nan"))
+    with (
+        pytest.raises(RuntimeError, match="probability tensor contains"),
+        distribution_checks(False),
+    ):
+        assert Distribution._validate_args is False
+        model.learn(total_timesteps=128)
+    assert Distribution._validate_args is default
+
+
+def test_runs_record_fast_torch_and_train_with_it_off(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    train(RunConfig(steps=512, fast_torch=False, **TINY), run_dir)
+    assert json.loads((run_dir / "config.json").read_text())["config"]["fast_torch"] is False
+    assert RunConfig().fast_torch is True
 
 
 # --- learning (slow) ----------------------------------------------------------------------------
