@@ -9,6 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from .argtypes import positive_int
 from .crop import make_observation, parse_observation_arg
 
 
@@ -19,16 +20,6 @@ def _observation(text: str) -> Any:
     except ValueError as err:
         raise argparse.ArgumentTypeError(str(err)) from None
     return spec
-
-
-def _positive(text: str) -> int:
-    try:
-        value = float(text.replace("_", ""))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1 or value != int(value):  # 2e5 is fine, 1.5 is not
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return int(value)
 
 
 OBS_HELP = (
@@ -236,9 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help=OBS_HELP + "; highlights what each agent observes",
     )
-    p.add_argument("--n-agents", type=_positive, default=None)
+    p.add_argument("--n-agents", type=positive_int, default=None)
     p.add_argument("--random-start", action="store_true")
-    p.add_argument("--count", type=_positive, default=10, help="mazes shown for a pool")
+    p.add_argument("--count", type=positive_int, default=10, help="mazes shown for a pool")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ansi", action="store_true", help="also print the map as text")
     p.set_defaults(func=cmd_render)
@@ -248,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--observation", type=_observation, default=None, help=OBS_HELP)
     p.add_argument("--algo", choices=["ppo", "a2c"], default="ppo")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=_positive, default=1_000_000, help="step budget (default 1M)")
+    p.add_argument("--steps", type=positive_int, default=1_000_000, help="step budget (default 1M)")
     p.add_argument(
         "--stop",
         nargs="?",
@@ -256,8 +247,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="stop once Validation Return reaches this (no value: the env's threshold)",
     )
-    p.add_argument("--n-envs", type=_positive, default=4)
-    p.add_argument("--n-agents", type=_positive, default=None)
+    p.add_argument("--n-envs", type=positive_int, default=4)
+    p.add_argument("--n-agents", type=positive_int, default=None)
     p.add_argument("--random-start", action="store_true")
     p.add_argument(
         "--eval-env",
@@ -266,8 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="evaluating env, repeatable (default: the registry's), "
         "e.g. Maze11, HoleyGrid:n_agents=4",
     )
-    p.add_argument("--eval-every", type=_positive, default=8192)
-    p.add_argument("--eval-episodes", type=_positive, default=None)
+    p.add_argument("--eval-every", type=positive_int, default=8192)
+    p.add_argument("--eval-episodes", type=positive_int, default=None)
     p.add_argument(
         "--hyperparams", default=None, help="JSON overrides, e.g. '{\"learning_rate\": 1e-3}'"
     )
@@ -303,7 +294,9 @@ def build_parser() -> argparse.ArgumentParser:
         required=True,
         help="env to evaluate on, repeatable: a name, a layout file, Name:n_agents=4",
     )
-    p.add_argument("--episodes", type=_positive, default=None, help="default: the env's protocol")
+    p.add_argument(
+        "--episodes", type=positive_int, default=None, help="default: the env's protocol"
+    )
     p.add_argument("--actions", dest="deterministic", choices=["greedy", "sampled"], default=None)
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_evaluate)
@@ -311,7 +304,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the paper's headline result in a few minutes")
     p.add_argument("--out", default="demo", help="folder for runs and pictures (default demo/)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=_positive, default=200_000, help="budget per run")
+    p.add_argument("--steps", type=positive_int, default=200_000, help="budget per run")
     p.set_defaults(func=cmd_demo)
 
     from . import bench, report, sweep

@@ -9,6 +9,11 @@ Episode ``e`` of an evaluation is reset with seed ``seed + e``, and sampled acti
 torch's generator seeded with ``seed`` (its state restored afterwards, so evaluating never shifts
 a training run's own draws): an evaluation is reproducible and every evaluation point of a run
 sees the same draws.
+
+Episodes are played on :class:`~crop_marl.core.GridCore` copies, the state and observation logic
+the Parallel env wraps, without its per-step dicts and infos: the same episodes as through
+``GridParallelEnv``'s API (its generator seeded the same way and drawn from in the same order;
+tests/test_evaluate.py checks them against a plain loop over that API), about twice as fast.
 """
 
 from __future__ import annotations
@@ -18,10 +23,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
+from .core import GridCore
 from .engine import BLOCKED_BY_AGENT, FELL_IN_HOLE, REACHED_GOAL
-from .parallel_env import GridParallelEnv
 
 Policy = Callable[[NDArray[Any], bool], NDArray[np.int64]]
 """(batch of observations, deterministic) → (batch,) actions."""
@@ -30,11 +36,23 @@ MAX_PARALLEL = 128
 
 
 def sb3_policy(model: Any) -> Policy:
-    """The greedy/sampled action function of an SB3 model."""
+    """The greedy/sampled action function of an SB3 actor-critic model.
+
+    The same actions, from the same torch draws, as ``model.predict`` on a batch, through the
+    policy's public ``get_distribution``: ``predict``'s per-call space checks and reshapes cost
+    ~35% of a 100-episode batch here. Making it puts the policy in evaluation mode.
+    """
+    import torch
+
+    policy = model.policy
+    policy.set_training_mode(False)  # as predict() does; nothing trains while this is in use
+    device = policy.device
 
     def act(obs: NDArray[Any], deterministic: bool) -> NDArray[np.int64]:
-        actions, _ = model.predict(obs, deterministic=deterministic)
-        return np.asarray(actions).reshape(-1)
+        with torch.no_grad():
+            dist = policy.get_distribution(torch.as_tensor(obs, device=device))
+            actions = dist.get_actions(deterministic=deterministic)
+        return actions.cpu().numpy().reshape(-1)
 
     return act
 
@@ -123,6 +141,58 @@ def run_episodes(
         return _play(policy, env_options, episodes, deterministic, seed, options)
 
 
+@dataclass
+class _Episode:
+    """One episode in progress on its own core: who still acts, what each of them sees, and the
+    outcome so far (Python lists: numpy item updates cost more than the step itself)."""
+
+    index: int
+    core: GridCore
+    rng: np.random.Generator
+    acting: list[int]
+    obs: list[NDArray[Any]]  # one per acting agent, in the order of ``acting``
+    returns: list[float]
+    success: list[bool]
+    holes: list[bool]
+    collisions: int = 0
+    length: int = 0
+
+
+def _start(core: GridCore, e: int, seed: int, options: list[dict[str, Any]] | None) -> _Episode:
+    """Reset ``core`` for episode ``e`` exactly as ``GridParallelEnv.reset(seed=seed + e)``."""
+    rng, _ = seeding.np_random(seed + e)
+    core.reset(rng, None if options is None else options[e])
+    n = core.n_agents
+    agents = list(range(n))
+    obs = [core.observe(i, rng) for i in agents]
+    return _Episode(e, core, rng, agents, obs, [0.0] * n, [False] * n, [False] * n)
+
+
+def _cores(env_options: dict[str, Any], count: int) -> list[GridCore]:
+    """``count`` cores of the env, kept between evaluations: a reset rebuilds all of a core's
+    episode state, and building 100 of them cost ~7% of an evaluation."""
+    key = tuple((k, v if _hashable(v) else repr(v)) for k, v in sorted(env_options.items()))
+    cores = _CORES.pop(key, [])
+    core_options = {k: v for k, v in env_options.items() if k != "render_mode"}
+    cores += [GridCore(**core_options) for _ in range(count - len(cores))]
+    _CORES[key] = cores
+    while len(_CORES) > _CORES_KEPT:
+        _CORES.pop(next(iter(_CORES)))
+    return cores[:count]
+
+
+def _hashable(value: Any) -> bool:
+    try:
+        hash(value)
+    except TypeError:
+        return False
+    return True
+
+
+_CORES: dict[tuple[Any, ...], list[GridCore]] = {}  # the most recently used last
+_CORES_KEPT = 4  # a run evaluates on its training env and one or two others
+
+
 def _play(
     policy: Policy,
     env_options: dict[str, Any],
@@ -131,52 +201,50 @@ def _play(
     seed: int,
     options: list[dict[str, Any]] | None,
 ) -> EvalResult:
-    first = GridParallelEnv(**env_options)
-    n_agents = first.core.n_agents
-    copies = [first] + [
-        GridParallelEnv(**env_options) for _ in range(min(episodes, MAX_PARALLEL) - 1)
-    ]
+    cores = _cores(env_options, min(episodes, MAX_PARALLEL))
+    n_agents = cores[0].n_agents
     returns = np.zeros((episodes, n_agents))
     success = np.zeros((episodes, n_agents), dtype=bool)
     holes = np.zeros((episodes, n_agents), dtype=bool)
     collisions = np.zeros(episodes, dtype=np.int64)
     lengths = np.zeros(episodes, dtype=np.int64)
 
-    running: dict[int, tuple[GridParallelEnv, dict[str, Any]]] = {}  # episode -> (env, obs)
-    next_episode = 0
-
-    def start(env: GridParallelEnv) -> None:
-        nonlocal next_episode
-        e = next_episode
-        next_episode += 1
-        obs, _ = env.reset(seed=seed + e, options=None if options is None else options[e])
-        running[e] = (env, obs)
-
-    for env in copies:
-        start(env)
+    running = [_start(core, e, seed, options) for e, core in enumerate(cores)]
+    next_episode = len(running)
     while running:
-        keys = [(e, agent) for e, (env, _) in running.items() for agent in env.agents]
-        batch = np.stack([running[e][1][agent] for e, agent in keys])
-        actions = policy(batch, deterministic)
-        joint: dict[int, dict[str, int]] = {}
-        for (e, agent), a in zip(keys, actions, strict=True):
-            joint.setdefault(e, {})[agent] = int(a)
-        for e in list(running):
-            env, _ = running[e]
-            obs, rewards, _, _, _ = env.step(joint[e])
-            world = env.core.world
-            lengths[e] += 1
-            for agent, r in rewards.items():
-                i = env.agent_index[agent]
-                returns[e, i] += r
-                event = world.events[i]
-                success[e, i] |= event == REACHED_GOAL
-                holes[e, i] |= event == FELL_IN_HOLE
-                collisions[e] += event == BLOCKED_BY_AGENT
-            if env.agents:
-                running[e] = (env, obs)
-            else:
-                del running[e]
-                if next_episode < episodes:
-                    start(env)
+        batch = np.stack([o for ep in running for o in ep.obs])
+        actions = policy(batch, deterministic).tolist()
+        k = 0
+        going_on, started = [], []  # the next batch: episodes going on, then those just begun
+        for ep in running:
+            core, world, acting = ep.core, ep.core.world, ep.acting
+            joint = [0] * n_agents
+            for i in acting:
+                joint[i] = int(actions[k])
+                k += 1
+            rewards, terminated, truncated = world.step(joint)
+            ep.length += 1
+            events = world.events
+            for i in acting:
+                ep.returns[i] += rewards[i]
+                if terminated[i]:
+                    ep.success[i] = events[i] == REACHED_GOAL
+                    ep.holes[i] = events[i] == FELL_IN_HOLE
+                elif events[i] == BLOCKED_BY_AGENT:
+                    ep.collisions += 1
+            left = [i for i in acting if not (terminated[i] or truncated)]
+            if left:
+                # observe every agent that acted, as the env's step does: a stochastic
+                # observation (RAD) then draws from the generator in the same order
+                seen = {i: core.observe(i, ep.rng) for i in acting}
+                ep.acting, ep.obs = left, [seen[i] for i in left]
+                going_on.append(ep)
+                continue
+            e = ep.index
+            returns[e], success[e], holes[e] = ep.returns, ep.success, ep.holes
+            collisions[e], lengths[e] = ep.collisions, ep.length
+            if next_episode < episodes:
+                started.append(_start(core, next_episode, seed, options))
+                next_episode += 1
+        running = going_on + started
     return EvalResult(returns, success, holes, collisions, lengths)

@@ -47,6 +47,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from .argtypes import positive_float, positive_int
+
 if TYPE_CHECKING:  # the CLI imports this module for every command: keep torch out of it
     from .sweep_spec import PlannedRun, SweepSpec
     from .train import RunConfig
@@ -602,26 +604,6 @@ def print_result(result: SweepResult, console: Any) -> None:
 # -- the command --------------------------------------------------------------------------------
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return value
-
-
 def cmd_sweep(args: argparse.Namespace) -> int:
     try:
         result = run_sweep(
@@ -655,17 +637,17 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("spec", help="spec file, e.g. examples/specs/evaluation.toml")
     p.add_argument("--out", required=True, help="sweep folder (created)")
     p.add_argument(
-        "--seeds", type=_positive_int, default=None, help="seeds 0..N-1 instead of the spec's"
+        "--seeds", type=positive_int, default=None, help="seeds 0..N-1 instead of the spec's"
     )
     p.add_argument(
         "--steps-scale",
-        type=_positive_float,
+        type=positive_float,
         default=1.0,
         help="multiply every step budget (e.g. 0.05 for a quick check)",
     )
     p.add_argument(
         "--workers",
-        type=_positive_int,
+        type=positive_int,
         default=None,
         help=f"parallel runs (default: one per core, here {default_workers()}); with --backend "
         "ray, the CPUs of the local Ray instance (a cluster brings its own)",

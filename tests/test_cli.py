@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from crop_marl.argtypes import positive_int
 from crop_marl.cli import build_parser, main
 from crop_marl.train import is_finished
 
@@ -60,6 +61,11 @@ def test_every_subcommand_has_help(command: str, capsys: pytest.CaptureFixture[s
     assert code == 0 and f"crop-marl {command}" in out
 
 
+@pytest.mark.parametrize("text, value", [("200000", 200000), ("200_000", 200000), ("2e5", 200000)])
+def test_positive_int_reads_the_forms_a_step_budget_is_written_in(text: str, value: int) -> None:
+    assert positive_int(text) == value
+
+
 def test_no_command_is_an_error(capsys: pytest.CaptureFixture[str]) -> None:
     code, _, err = run([], capsys)
     assert code == 2 and "COMMAND" in err
@@ -76,6 +82,13 @@ def test_no_command_is_an_error(capsys: pytest.CaptureFixture[str]) -> None:
         (["train", "--steps", "0"], "argument --steps: expected a positive integer, got '0'"),
         (["train", "--steps", "many"], "argument --steps: expected a positive integer"),
         (["train", "--n-envs", "-2"], "argument --n-envs: expected a positive integer"),
+        (["train", "--steps", "1.5"], "argument --steps: expected a positive integer, got '1.5'"),
+        (["train", "--steps", "inf"], "argument --steps: expected a positive integer, got 'inf'"),
+        (
+            ["sweep", "x.toml", "--out", "o", "--seeds", "0"],
+            "argument --seeds: expected a positive",
+        ),
+        (["sweep", "x.toml", "--out", "o", "--steps-scale", "inf"], "expected a number > 0"),
         (["train", "--algo", "dqn"], "argument --algo: invalid choice: 'dqn'"),
         (["train", "--eval-env", "HoleyGrid:foo=1"], "eval env 'HoleyGrid:foo=1'"),
         (["train", "--eval-env", "HoleyGrid:n_agents=x"], "options are n_agents=N"),

@@ -18,6 +18,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 import torch
+from conftest import bfs_actions
 
 import crop_marl.evaluate as evaluate
 from crop_marl.evaluate import EvalResult, run_episodes, sb3_policy
@@ -235,3 +236,92 @@ def test_eval_result_summary_of_one_agent_has_no_per_agent_columns() -> None:
         "collisions": 0.0,
         "length": 5.0,
     }
+
+
+# --- the batched evaluator plays the same episodes as the env's own API -------------------------
+
+
+def hashed(batch: np.ndarray, deterministic: bool) -> np.ndarray:
+    """A varied policy that is a pure function of each observation, so batching cannot change it.
+
+    Where it sees a way to a goal (and the agent alone) it mostly walks a shortest path there, so
+    episodes end at many lengths; otherwise, and on one step in three, it plays the observation's
+    hash.
+    """
+    actions = []
+    for obs in batch:
+        h = hash(obs.tobytes())
+        agent = np.argwhere(obs == AGENT)
+        action = h % 4
+        if obs.ndim == 2 and len(agent) == 1 and h % 3:
+            try:
+                grid = np.where(obs == AGENT, 1, obs)
+                action = bfs_actions(grid, tuple(int(v) for v in agent[0]))[0]
+            except AssertionError:  # no goal in sight
+                pass
+        actions.append(action)
+    return np.array(actions)
+
+
+def reference_episode(env_options: dict, seed: int, options: dict | None) -> tuple:
+    """One episode through GridParallelEnv's public API.
+
+    Returns: (returns, success, holes) per agent, collisions and length of the episode.
+    """
+    env = GridParallelEnv(**env_options)
+    obs, _ = env.reset(seed=seed, options=options)
+    n = len(env.possible_agents)
+    returns, success, holes = [0.0] * n, [False] * n, [False] * n
+    collisions = length = 0
+    while env.agents:
+        acting = list(env.agents)
+        actions = hashed(np.stack([obs[a] for a in acting]), True)
+        obs, rewards, _, _, infos = env.step(dict(zip(acting, actions.tolist(), strict=True)))
+        length += 1
+        for a in acting:
+            i = env.agent_index[a]
+            returns[i] += rewards[a]
+            success[i] |= infos[a]["is_success"]
+            holes[i] |= infos[a]["fell_in_hole"]
+            collisions += infos[a].get("blocked", False)
+    return returns, success, holes, collisions, length
+
+
+@pytest.mark.parametrize(
+    "env_options",
+    [
+        {"env": "HoleyGrid", "observation": "radius", "random_start": True},
+        {"env": "Mazes7", "observation": "full", "random_start": True},
+        {"env": "HoleyGrid", "observation": "rad"},  # stochastic: the generator's order matters
+        {"env": "HoleyGrid_4a", "observation": "rad"},
+        {"env": "HoleyGrid_4a", "observation": "object", "random_start": True},
+        {"env": "HoleyGrid", "observation": "action", "n_agents": 3, "random_start": True},
+        {"env": "Mazes7", "observation": "full", "n_agents": 2, "max_steps": 30},
+    ],
+    ids=lambda o: "-".join(str(v) for v in o.values()),
+)
+def test_batched_episodes_equal_the_envs_own_episodes(
+    env_options: dict, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(evaluate, "MAX_PARALLEL", 5)  # copies are reused for later episodes
+    episodes, seed = 12, 40
+    result = run_episodes(hashed, env_options, episodes, deterministic=True, seed=seed)
+    for e in range(episodes):
+        returns, success, holes, collisions, length = reference_episode(env_options, seed + e, None)
+        assert result.returns[e].tolist() == returns, e
+        assert result.success[e].tolist() == success and result.holes[e].tolist() == holes, e
+        assert (result.collisions[e], result.lengths[e]) == (collisions, length), e
+    outcomes = {
+        (*r, n) for r, n in zip(result.returns.tolist(), result.lengths.tolist(), strict=True)
+    }
+    assert len(outcomes) > 1  # the episodes differ
+
+
+def test_sb3_policy_draws_the_same_actions_as_predict(untrained_ppo) -> None:
+    env = GridParallelEnv("Maze7", observation="radius", random_start=True)
+    batch = np.stack([env.reset(seed=s)[0]["agent_0"] for s in range(64)])
+    for deterministic in (True, False):
+        torch.manual_seed(3)
+        expected, _ = untrained_ppo.predict(batch, deterministic=deterministic)
+        torch.manual_seed(3)
+        assert sb3_policy(untrained_ppo)(batch, deterministic).tolist() == expected.tolist()
