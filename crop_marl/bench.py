@@ -46,6 +46,7 @@ import json
 import math
 import os
 import platform
+import shutil
 import statistics
 import tempfile
 import time
@@ -97,6 +98,7 @@ class Budget:
         eval_steps, eval_hyper: budget and PPO overrides of the evaluation-share run (SB3's
             defaults unless a test shrinks them).
         sweep_runs, sweep_steps: how many identical runs the sweep measurement trains, each budget.
+        sweep_rounds: 1- and 2-worker sweeps timed, each; the figures are the means.
     """
 
     mode: str
@@ -110,6 +112,7 @@ class Budget:
     eval_hyper: dict[str, Any] = field(default_factory=dict)
     sweep_runs: int = 4
     sweep_steps: int = 2048
+    sweep_rounds: int = 1
 
 
 QUICK = Budget(
@@ -136,6 +139,7 @@ FULL = Budget(
     eval_steps=40960,
     sweep_runs=4,
     sweep_steps=16384,
+    sweep_rounds=2,
 )
 
 _cpu: Callable[[], float] = time.process_time
@@ -558,26 +562,28 @@ def bench_sweep(budget: Budget) -> dict[str, float]:
         warm = ctx.Process(target=os.getpid)
         warm.start()
         warm.join()
-    seconds = {}
+    # Rounds alternate the order (1 then 2 workers, then 2 then 1), so a drift in the machine's
+    # speed cancels; single pairs measured 1.75x to 2.06x here.
+    seconds: dict[int, list[float]] = {1: [], 2: []}
     with tempfile.TemporaryDirectory(prefix="crop-marl-bench-") as tmp:
-        for workers in (1, 2):
-            t0 = time.perf_counter()
-            result = sweep.run_sweep(
-                _sweep_spec(budget, workers),
-                Path(tmp) / f"w{workers}",
-                workers=workers,
-                console=Console(file=io.StringIO()),
-            )
-            seconds[workers] = time.perf_counter() - t0
-            if result.exit_code != 0:
-                raise RuntimeError(
-                    f"the bench sweep with {workers} workers failed: {result.outcomes}"
+        for rnd in range(budget.sweep_rounds):
+            for workers in (1, 2) if rnd % 2 == 0 else (2, 1):
+                out = Path(tmp) / f"r{rnd}w{workers}"
+                t0 = time.perf_counter()
+                result = sweep.run_sweep(
+                    _sweep_spec(budget, workers),
+                    out,
+                    workers=workers,
+                    console=Console(file=io.StringIO()),
                 )
-    return {
-        "sweep_scaling": seconds[1] / seconds[2],
-        "sweep_seconds.1": seconds[1],
-        "sweep_seconds.2": seconds[2],
-    }
+                seconds[workers].append(time.perf_counter() - t0)
+                if result.exit_code != 0:
+                    raise RuntimeError(
+                        f"the bench sweep with {workers} workers failed: {result.outcomes}"
+                    )
+                shutil.rmtree(out)
+    one, two = statistics.mean(seconds[1]), statistics.mean(seconds[2])
+    return {"sweep_scaling": one / two, "sweep_seconds.1": one, "sweep_seconds.2": two}
 
 
 # --------------------------------------------------------------------------- the whole bench
@@ -759,7 +765,8 @@ def print_tables(result: dict[str, Any], console: Any = None) -> None:
         )
     if "sweep_scaling" in result:
         console.print(
-            f"sweep: {meta['budget']['sweep_runs']} runs, "
+            f"sweep: {meta['budget']['sweep_runs']} runs, mean of "
+            f"{meta['budget'].get('sweep_rounds', 1)} round(s): "
             f"1 worker {result['sweep_seconds.1']:.1f} s, "
             f"2 workers {result['sweep_seconds.2']:.1f} s → scaling {result['sweep_scaling']:.2f}×"
         )

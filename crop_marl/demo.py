@@ -64,6 +64,6 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200_000) -> list[dict]:
         "The paper: all observations learn HoleyGrid, but only the CROPs keep reaching the goal "
         "once the holes move (Full Observation stays at or below -50). Measured here over 8 "
         "seeds: Full fails the shift in all 8, Radius keeps the goal in 4 "
-        "(examples/reports/evaluation/report.md)."
+        "(examples/reports/paper/report.md)."
     )
     return [{"method": t, **s} for t, s, _ in rows]

@@ -455,7 +455,7 @@ def test_radius_ppo_solves_holey_grid_and_its_shift(tmp_path: Path, record_prope
 @pytest.mark.slow
 def test_full_observation_ppo_with_the_same_budget(tmp_path: Path, record_property: Any) -> None:
     # Reported, not asserted: Full Observation may or may not reach 40 in 150k steps, and the
-    # paper's claim is that it fails the shift (measured here: 42 at 114,688 steps, shift -52;
+    # paper's claim is that it fails the shift (measured here: 42 at 122,880 steps, shift -52;
     # ~50 s of CPU).
     config = RunConfig(env="HoleyGrid", observation="full", seed=0, steps=150_000, stop=40)
     summary = train(config, tmp_path / "full")
