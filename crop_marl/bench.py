@@ -68,19 +68,21 @@ BACKENDS = ("supersuit", "native")  # crop_marl.vec.BACKENDS, without importing 
 FAST = "native_fast_torch"  # the native vec env with RunConfig.fast_torch
 VEC_KEYS = {"supersuit": "supersuit_path", "native": "native"}
 
-TARGETS: dict[str, tuple[str, float]] = {  # key: (what, the least value that meets it)
+TARGETS: dict[str, tuple[str, str, float]] = {  # key: (what, ">=" or "<=", bound)
     **{
-        f"env.parallel.HoleyGrid.{o}": (f"parallel HoleyGrid {o}", 150e3 if o == "full" else 100e3)
+        f"env.parallel.HoleyGrid.{o}": (
+            f"parallel HoleyGrid {o}",
+            ">=",
+            150e3 if o == "full" else 100e3,
+        )
         for o in OBS
     },
-    **{f"env.gym.HoleyGrid.{o}": (f"gym HoleyGrid {o}", 200e3) for o in OBS},
-    **{f"env.aec.HoleyGrid.{o}": (f"AEC HoleyGrid {o}", 50e3) for o in OBS},
-    f"env.parallel.{MULTI_ENV}.radius": ("4-agent HoleyGrid radius (env steps)", 50e3),
-    **{f"train_ratio_to_ceiling.{o}": (f"PPO {o}, native vec / ceiling", 0.95) for o in OBS},
-    "sweep_scaling": ("sweep, 2 workers / 1 worker", 1.8),
-}
-AT_MOST_TARGETS: dict[str, tuple[str, float]] = {  # key: (what, the most value that meets it)
-    f"eval_share.{EVAL_ENV}_projected_200k": (f"evaluation share, {EVAL_ENV} 200k run", 0.10),
+    **{f"env.gym.HoleyGrid.{o}": (f"gym HoleyGrid {o}", ">=", 200e3) for o in OBS},
+    **{f"env.aec.HoleyGrid.{o}": (f"AEC HoleyGrid {o}", ">=", 50e3) for o in OBS},
+    f"env.parallel.{MULTI_ENV}.radius": ("4-agent HoleyGrid radius (env steps)", ">=", 50e3),
+    **{f"train_ratio_to_ceiling.{o}": (f"PPO {o}, native vec / ceiling", ">=", 0.95) for o in OBS},
+    "sweep_scaling": ("sweep, 2 workers / 1 worker", ">=", 1.8),
+    f"eval_share.{EVAL_ENV}_projected_200k": (f"evaluation share, {EVAL_ENV} 200k run", "<=", 0.10),
 }
 
 
@@ -653,22 +655,15 @@ def run_bench(
     result["meta"]["seconds"] = round(time.perf_counter() - t0, 2)
     result["meta"]["load_average_end"] = list(os.getloadavg())
     result["targets"] = {
-        key: {"what": what, "target": target, "value": result[key], "met": result[key] >= target}
-        for key, (what, target) in TARGETS.items()
+        key: {
+            "what": what,
+            "target": bound,
+            "value": result[key],
+            "met": result[key] >= bound if op == ">=" else result[key] <= bound,
+        }
+        for key, (what, op, bound) in TARGETS.items()
         if key in result
     }
-    result["targets"].update(
-        {
-            key: {
-                "what": what,
-                "target": target,
-                "value": result[key],
-                "met": result[key] <= target,
-            }
-            for key, (what, target) in AT_MOST_TARGETS.items()
-            if key in result
-        }
-    )
     return result
 
 
@@ -766,7 +761,7 @@ def print_tables(result: dict[str, Any], console: Any = None) -> None:
     if "sweep_scaling" in result:
         console.print(
             f"sweep: {meta['budget']['sweep_runs']} runs, mean of "
-            f"{meta['budget'].get('sweep_rounds', 1)} round(s): "
+            f"{meta['budget']['sweep_rounds']} round(s): "
             f"1 worker {result['sweep_seconds.1']:.1f} s, "
             f"2 workers {result['sweep_seconds.2']:.1f} s → scaling {result['sweep_scaling']:.2f}×"
         )
@@ -779,7 +774,7 @@ def print_tables(result: dict[str, Any], console: Any = None) -> None:
             table.add_row(
                 t["what"],
                 fmt(t["value"]),
-                ("≤ " if key in AT_MOST_TARGETS else "≥ ") + fmt(t["target"]),
+                {">=": "≥ ", "<=": "≤ "}[TARGETS[key][1]] + fmt(t["target"]),
                 "[green]yes[/]" if t["met"] else "[red]no[/]",
             )
         console.print(table)

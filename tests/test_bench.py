@@ -58,7 +58,7 @@ def check_result(result: dict) -> None:
     meta = result["meta"]
     assert meta["mode"] in ("quick", "full", "smoke")
     assert {"timer", "statistic", "cpu_count", "load_average_start", "versions"} <= set(meta)
-    assert set(result["targets"]) == set(bench.TARGETS) | set(bench.AT_MOST_TARGETS)
+    assert set(result["targets"]) == set(bench.TARGETS)
     for target in result["targets"].values():
         assert set(target) == {"what", "target", "value", "met"}
     json.dumps(result)  # every value is plain JSON
