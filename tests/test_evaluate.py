@@ -13,6 +13,7 @@ HoleyGrid (agent_0 at (1, 1); HoleyGrid_2a adds agent_1 at (2, 1)), rows and col
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Callable
 
 import numpy as np
@@ -250,7 +251,7 @@ def hashed(batch: np.ndarray, deterministic: bool) -> np.ndarray:
     """
     actions = []
     for obs in batch:
-        h = hash(obs.tobytes())
+        h = zlib.crc32(obs.tobytes())  # hash() of bytes changes with PYTHONHASHSEED
         agent = np.argwhere(obs == AGENT)
         action = h % 4
         if obs.ndim == 2 and len(agent) == 1 and h % 3:
