@@ -59,8 +59,13 @@ def rad(
     cutout: tuple[float, float] = (0.04, 0.24),
 ) -> NDArray[np.int8]:
     """A random crop + translate + cutout of ``full_obs``: same shape, −1 where nothing is seen."""
+    return _augment(full_obs, rng, _plan(full_obs.shape, crop, tuple(cutout)))
+
+
+def _augment(full_obs: NDArray[Any], rng: np.random.Generator, plan: tuple) -> NDArray[np.int8]:
+    """:func:`rad` with its sizes already worked out (``plan``, from :func:`_plan`)."""
     rows, cols = full_obs.shape
-    ch, cw, h0, hn, w0, wn, blank = _plan((rows, cols), crop, tuple(cutout))
+    ch, cw, h0, hn, w0, wn, blank = plan
     # All eight uniform draws in one call (the same numbers as separate calls, in order): the
     # call, not the numbers, is what costs here; rng.integers with array bounds costs ~10x more.
     u0, u1, u2, u3, u4, u5, v0, v1 = rng.random(8).tolist()
@@ -116,6 +121,9 @@ class Rad(ObservationType):
         if not isinstance(self.augment, (bool, np.bool_)):
             raise ValueError(f"RAD augment must be True or False, got {self.augment!r}")
         object.__setattr__(self, "_rng", np.random.default_rng(self.seed))
+        # shape -> _plan(...): this dict lookup instead of the lru_cache call saves ~0.25 µs of
+        # RAD's ~2.6 µs, which runs once per agent and step
+        object.__setattr__(self, "_plans", {})
 
     def space(self, full: Box, agent: Any = None) -> Box:
         return Box(FILL, MAX_CODE, shape=full.shape, dtype=OBS_DTYPE)
@@ -123,7 +131,10 @@ class Rad(ObservationType):
     def observe(self, full_obs, pos, rng):
         if not self.augment:
             return full_obs.astype(OBS_DTYPE, copy=True)
-        return rad(full_obs, self._rng if rng is None else rng, self.crop, self.cutout)
+        plan = self._plans.get(full_obs.shape)
+        if plan is None:
+            plan = self._plans[full_obs.shape] = _plan(full_obs.shape, self.crop, self.cutout)
+        return _augment(full_obs, self._rng if rng is None else rng, plan)
 
     def describe(self) -> str:
         return f"rad(crop={self.crop},cutout={self.cutout[0]}-{self.cutout[1]})" + (
