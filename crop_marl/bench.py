@@ -136,7 +136,8 @@ FULL = Budget(
     reps=3,
     env_seconds=0.3,
     vec_seconds=0.6,
-    train_reps=3,
+    # a training sample's ratio to the ceiling varies by ~±10% between rounds: 5 rounds' median
+    train_reps=5,
     train_steps=8192,
     eval_steps=40960,
     sweep_runs=4,
