@@ -46,7 +46,6 @@ import json
 import math
 import os
 import platform
-import shutil
 import statistics
 import tempfile
 import time
@@ -136,7 +135,8 @@ FULL = Budget(
     reps=3,
     env_seconds=0.3,
     vec_seconds=0.6,
-    # a training sample's ratio to the ceiling varies by ~±10% between rounds: 5 rounds' median
+    # a one-iteration sample's ratio to the ceiling is noisy (medians of 3 rounds moved by up to
+    # 0.13 between full runs: RAD 0.986 and 0.855), so the median of 5
     train_reps=5,
     train_steps=8192,
     eval_steps=40960,
@@ -433,12 +433,10 @@ class _TrainRun:
 def _train_sample(make_venv: Callable[[], Any], fast_torch: bool, budget: Budget) -> _TrainRun:
     from stable_baselines3 import PPO
 
-    from .train import distribution_checks, use_fused_adam
+    from .train import fast_torch_learning
 
     venv = make_venv()
     model = PPO("MlpPolicy", venv, seed=0, device="cpu", verbose=0, **budget.train_hyper)
-    if fast_torch:
-        use_fused_adam(model.policy)
     collect = model.collect_rollouts
     rollout = 0.0
 
@@ -451,10 +449,10 @@ def _train_sample(make_venv: Callable[[], Any], fast_torch: bool, budget: Budget
             rollout += _cpu() - t0
 
     model.collect_rollouts = timed_collect  # type: ignore[method-assign]
-    t0 = _cpu()
-    with distribution_checks(not fast_torch):
+    with fast_torch_learning(model, fast_torch):
+        t0 = _cpu()
         model.learn(total_timesteps=budget.train_steps)
-    took = _cpu() - t0
+        took = _cpu() - t0
     venv.close()
     return _TrainRun(model.num_timesteps / took, took, rollout)
 
@@ -571,11 +569,10 @@ def bench_sweep(budget: Budget) -> dict[str, float]:
     with tempfile.TemporaryDirectory(prefix="crop-marl-bench-") as tmp:
         for rnd in range(budget.sweep_rounds):
             for workers in (1, 2) if rnd % 2 == 0 else (2, 1):
-                out = Path(tmp) / f"r{rnd}w{workers}"
                 t0 = time.perf_counter()
                 result = sweep.run_sweep(
                     _sweep_spec(budget, workers),
-                    out,
+                    Path(tmp) / f"r{rnd}w{workers}",
                     workers=workers,
                     console=Console(file=io.StringIO()),
                 )
@@ -584,7 +581,6 @@ def bench_sweep(budget: Budget) -> dict[str, float]:
                     raise RuntimeError(
                         f"the bench sweep with {workers} workers failed: {result.outcomes}"
                     )
-                shutil.rmtree(out)
     one, two = statistics.mean(seconds[1]), statistics.mean(seconds[2])
     return {"sweep_scaling": one / two, "sweep_seconds.1": one, "sweep_seconds.2": two}
 
@@ -658,6 +654,7 @@ def run_bench(
     result["targets"] = {
         key: {
             "what": what,
+            "direction": op,
             "target": bound,
             "value": result[key],
             "met": result[key] >= bound if op == ">=" else result[key] <= bound,
@@ -770,12 +767,12 @@ def print_tables(result: dict[str, Any], console: Any = None) -> None:
         table = Table(title="targets")
         for col in ("target", "figure", "needed", "met"):
             table.add_column(col)
-        for key, t in result["targets"].items():
+        for t in result["targets"].values():
             fmt = (lambda v: f"{v:.3f}") if t["target"] < 10 else _rate
             table.add_row(
                 t["what"],
                 fmt(t["value"]),
-                {">=": "≥ ", "<=": "≤ "}[TARGETS[key][1]] + fmt(t["target"]),
+                {">=": "≥ ", "<=": "≤ "}[t["direction"]] + fmt(t["target"]),
                 "[green]yes[/]" if t["met"] else "[red]no[/]",
             )
         console.print(table)

@@ -275,6 +275,16 @@ def distribution_checks(enabled: bool) -> Iterator[None]:
         Distribution.set_default_validate_args(previous)
 
 
+@contextlib.contextmanager
+def fast_torch_learning(model: Any, enabled: bool) -> Iterator[None]:
+    """What ``RunConfig.fast_torch`` does around ``model.learn()``: fused Adam (call this before
+    the first update) and no distribution checks when ``enabled``; SB3's defaults otherwise."""
+    if enabled:
+        use_fused_adam(model.policy)
+    with distribution_checks(not enabled):
+        yield
+
+
 def _obs_label(obs: ObservationType) -> str:
     if isinstance(obs, Composed):
         return "+".join(_obs_label(p) for p in obs.parts)
@@ -486,14 +496,12 @@ def train(
     venv = make_vec_env(config.env_options(), config.n_envs, config.seed, backend=config.vec)
     algo = {"ppo": PPO, "a2c": A2C}[config.algo]
     model = algo("MlpPolicy", venv, seed=config.seed, device="cpu", verbose=0, **config.hyperparams)
-    if config.fast_torch:
-        use_fused_adam(model.policy)
     model.set_logger(configure(str(run_dir / "tb"), ["tensorboard"]))
     callback = ProtocolEval(config, run_dir, model.observation_space)
-    t0 = time.perf_counter()
-    with distribution_checks(not config.fast_torch):
+    with fast_torch_learning(model, config.fast_torch):
+        t0 = time.perf_counter()
         model.learn(total_timesteps=config.steps, callback=callback, progress_bar=progress_bar)
-    wall = time.perf_counter() - t0
+        wall = time.perf_counter() - t0
     tmp_model = run_dir / ".model.tmp.zip"
     model.save(tmp_model)
     os.replace(tmp_model, run_dir / "model.zip")

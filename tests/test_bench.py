@@ -59,8 +59,9 @@ def check_result(result: dict) -> None:
     assert meta["mode"] in ("quick", "full", "smoke")
     assert {"timer", "statistic", "cpu_count", "load_average_start", "versions"} <= set(meta)
     assert set(result["targets"]) == set(bench.TARGETS)
-    for target in result["targets"].values():
-        assert set(target) == {"what", "target", "value", "met"}
+    for key, target in result["targets"].items():
+        assert set(target) == {"what", "direction", "target", "value", "met"}
+        assert target["direction"] == bench.TARGETS[key][1], key
     json.dumps(result)  # every value is plain JSON
 
 

@@ -25,6 +25,7 @@ from crop_marl.train import (
     RunConfig,
     distribution_checks,
     evaluate_run,
+    fast_torch_learning,
     is_finished,
     load_run,
     train,
@@ -378,9 +379,8 @@ def test_eval_target_parsing() -> None:
 def _ppo_parameters_after(updates: int, fast_torch: bool) -> torch.Tensor:
     venv = make_vec_env({"env": "HoleyGrid", "observation": "radius"}, 2, seed=0, backend="native")
     model = PPO("MlpPolicy", venv, seed=0, device="cpu", n_steps=64, batch_size=32)
-    if fast_torch:
-        assert use_fused_adam(model.policy)
-    with distribution_checks(not fast_torch):
+    with fast_torch_learning(model, fast_torch):  # what train() runs
+        assert bool(model.policy.optimizer.defaults.get("fused")) is fast_torch
         model.learn(total_timesteps=updates * 128)
     return torch.nn.utils.parameters_to_vector(model.policy.parameters()).detach()
 
