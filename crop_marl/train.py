@@ -42,6 +42,7 @@ from .registry import get_spec
 from .vec import BACKENDS, make_vec_env
 
 ALGOS = ("ppo", "a2c")
+TRAINERS = ("sb3", "batched")
 EVAL_SEED = 1_000_003
 """Evaluation episodes of a run with seed s reset with seeds EVAL_SEED·(s+1) + e."""
 
@@ -114,6 +115,9 @@ class RunConfig:
         fast_torch: the same algorithm, about 25% faster (PPO): torch's fused Adam kernel and no
             argument checks in ``torch.distributions``; see :func:`use_fused_adam` and
             :func:`distribution_checks`.
+        trainer: ``"sb3"`` (SB3's ``learn()``, the reference) or ``"batched"`` (the same PPO/A2C
+            for many runs in one process, :mod:`crop_marl.batched`; it always steps the native
+            vec env and ignores ``vec`` and ``fast_torch``).
     """
 
     env: str = "HoleyGrid"
@@ -135,6 +139,7 @@ class RunConfig:
     threads: int = 1
     vec: str = "supersuit"
     fast_torch: bool = True
+    trainer: str = "sb3"
 
     def validate(self) -> None:
         """Raises ValueError naming the first bad field."""
@@ -163,6 +168,14 @@ class RunConfig:
         get_spec(self.env)
         for target in self.targets():
             get_spec(target.env)
+        if self.trainer not in TRAINERS:
+            raise ValueError(f"trainer must be one of {TRAINERS}, got {self.trainer!r}")
+        if self.trainer == "batched":
+            from .batched import unsupported
+
+            reason = unsupported(self)
+            if reason:
+                raise ValueError(f"trainer 'batched' cannot train this run: {reason}")
 
     def targets(self) -> list[EvalTarget]:
         names = get_spec(self.env).evaluate_on if self.eval_envs is None else self.eval_envs
@@ -472,26 +485,13 @@ def train(
 
     config.validate()
     run_dir = Path(run_dir)
+    if config.trainer == "batched":
+        from .batched import train_batch
+
+        return train_batch([config], [run_dir], force=force)[0]
     if is_finished(run_dir) and not force:
         return json.loads((run_dir / "summary.json").read_text())
-    if run_dir.exists():
-        shutil.rmtree(run_dir)
-    run_dir.mkdir(parents=True)
-    obs_type = GridParallelEnv(**config.env_options()).core.observation
-    write_atomic(
-        run_dir / "config.json",
-        json.dumps(
-            {
-                "config": config.to_json(),
-                "run_name": config.run_name,
-                "method": config.method,
-                "observation": obs_type.describe(),
-                "versions": versions(),
-            },
-            indent=2,
-            default=str,
-        ),
-    )
+    start_run_dir(config, run_dir)
     torch.set_num_threads(config.threads)
     venv = make_vec_env(config.env_options(), config.n_envs, config.seed, backend=config.vec)
     algo = {"ppo": PPO, "a2c": A2C}[config.algo]
@@ -502,6 +502,34 @@ def train(
         t0 = time.perf_counter()
         model.learn(total_timesteps=config.steps, callback=callback, progress_bar=progress_bar)
         wall = time.perf_counter() - t0
+    summary = finish_run_dir(config, run_dir, model, callback, wall)
+    venv.close()
+    write_atomic(run_dir / "done", time.strftime("%Y-%m-%dT%H:%M:%S\n"))
+    return summary
+
+
+def start_run_dir(config: RunConfig, run_dir: Path, trainer: dict[str, Any] | None = None) -> None:
+    """Clear ``run_dir`` and write its config.json (``trainer``: what the batched trainer adds)."""
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True)
+    obs_type = GridParallelEnv(**config.env_options()).core.observation
+    data = {
+        "config": config.to_json(),
+        "run_name": config.run_name,
+        "method": config.method,
+        "observation": obs_type.describe(),
+        "versions": versions(),
+    }
+    if trainer is not None:
+        data["trainer"] = trainer
+    write_atomic(run_dir / "config.json", json.dumps(data, indent=2, default=str))
+
+
+def finish_run_dir(
+    config: RunConfig, run_dir: Path, model: Any, callback: ProtocolEval, wall: float
+) -> dict[str, Any]:
+    """Save a trained run's ``model.zip`` and ``summary.json`` (the caller writes ``done``)."""
     tmp_model = run_dir / ".model.tmp.zip"
     model.save(tmp_model)
     os.replace(tmp_model, run_dir / "model.zip")
@@ -526,8 +554,6 @@ def train(
         "skipped_eval_envs": callback.skipped,
     }
     write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2))
-    venv.close()
-    write_atomic(run_dir / "done", time.strftime("%Y-%m-%dT%H:%M:%S\n"))
     return summary
 
 

@@ -1,0 +1,591 @@
+"""The batched trainer: S runs of one observation size trained in one process, each as SB3 would.
+
+``RunConfig(trainer="batched")`` (or ``trainer = "batched"`` in a spec, ``--trainer batched`` on
+the command line) trains with this module instead of SB3's ``learn()``; :func:`train_batch` trains
+several such runs together. What the runs share is stepped as one batch:
+
+- **policies**: the S runs' networks are one :class:`~crop_marl.stacked.StackedActorCritic`,
+  updated by :func:`~crop_marl.stacked.ppo_update` / :func:`~crop_marl.stacked.a2c_update`
+  (SB3's ``PPO.train()`` / ``A2C.train()``, tested against them), so a Python-level step costs
+  about the same for 8 runs as for 1;
+- **environments**: each run keeps its own seeded native vec env
+  (:class:`~crop_marl.fastvec.NativeVecEnv` under TeamMonitor, what ``--vec native`` trains on);
+  their observations, rewards and dones are gathered into arrays over runs × slots.
+
+Everything else of a run is SB3's own, on an SB3 model built per run exactly as
+:func:`crop_marl.train.train` builds it (same seed, so the same initial parameters): its
+``_setup_learn`` (first reset), its logger (TensorBoard), its episode-info buffer and log dumps,
+its schedules (learning rate and clip range are read from it before each update), and the same
+:class:`~crop_marl.train.ProtocolEval` callback driven through the hooks ``learn()`` calls, in the
+same order — so evaluations, early stops, metrics.csv rows and summaries come at the same steps.
+At the end the trained parameters (and optimizer state) go back into that model, which saves the
+run's ``model.zip``: ``PPO.load`` / ``A2C.load`` read it like any other.
+
+What differs from SB3, by design: action sampling and minibatch shuffles draw from a per-run
+``numpy.random.Generator`` seeded with the run's seed (not torch's and numpy's global
+generators), so a run trains the same in a batch of 8 as alone (tested), and its trajectories
+are SB3's in distribution, not draw for draw.
+
+Runs train together when :func:`batch_key` agrees (algorithm, observation size, slots per step,
+rollout and minibatch sizes, optimizer, threads); learning rates, clip ranges, loss weights,
+γ, λ, budgets and early stops may differ per run. :func:`unsupported` says what it refuses.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from .stacked import (
+    A2CSettings,
+    PPOSettings,
+    Rollout,
+    StackedActorCritic,
+    StackedAdam,
+    StackedRMSprop,
+    a2c_update,
+    flatten_steps,
+    gae,
+    ppo_update,
+)
+from .train import (
+    ProtocolEval,
+    RunConfig,
+    finish_run_dir,
+    is_finished,
+    start_run_dir,
+    write_atomic,
+)
+
+DEVICES = ("auto", "cpu", "cuda")
+AUTO_CUDA_RUNS = 16
+"""``device="auto"`` uses CUDA for batches of at least this many runs, when there is a GPU (a
+choice, not a measurement: this project's machines have no GPU; small batches stay on the CPU,
+where SB3's per-step policy calls also run)."""
+
+LOG_INTERVAL = {"ppo": 1, "a2c": 100}
+"""SB3's ``learn()`` defaults (what :func:`crop_marl.train.train` calls it with)."""
+
+# hyperparams the batched trainer supports: key → what values (None: any value SB3 accepts)
+_NUMBER = "a number"
+_SUPPORTED: dict[str, dict[str, str | None]] = {
+    "common": {
+        "learning_rate": _NUMBER,
+        "n_steps": "an integer",
+        "gamma": _NUMBER,
+        "gae_lambda": _NUMBER,
+        "ent_coef": _NUMBER,
+        "vf_coef": _NUMBER,
+        "max_grad_norm": _NUMBER,
+        "normalize_advantage": "true or false",
+        "stats_window_size": "an integer",
+        "tensorboard_log": None,  # a run sets its own logger, so SB3 ignores it on both paths
+        "sde_sample_freq": None,  # only read with use_sde
+    },
+    "ppo": {"batch_size": "an integer", "n_epochs": "an integer", "clip_range": _NUMBER},
+    "a2c": {"rms_prop_eps": _NUMBER, "use_rms_prop": "true or false"},
+}
+# keys accepted only at SB3's default (a feature the batched trainer does not implement)
+_DEFAULT_ONLY: dict[str, tuple[Any, ...]] = {
+    "use_sde": (False,),
+    "policy_kwargs": (None, {}),
+    "rollout_buffer_class": (None,),
+    "rollout_buffer_kwargs": (None, {}),
+    "clip_range_vf": (None,),
+    "target_kl": (None,),
+}
+
+
+def _algo_class(algo: str) -> type:
+    from stable_baselines3 import A2C, PPO
+
+    return {"ppo": PPO, "a2c": A2C}[algo]
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def unsupported(config: RunConfig) -> str | None:
+    """Why the batched trainer cannot train ``config`` (None: it can).
+
+    It trains SB3's ``MlpPolicy`` with PPO or A2C on a ``Discrete`` action space, with the
+    hyperparams in ``_SUPPORTED`` given as plain numbers/booleans; SB3 features it does not
+    implement (gSDE, value clipping, ``target_kl``, custom policies or buffers) are refused.
+    """
+    allowed = {**_SUPPORTED["common"], **_SUPPORTED.get(config.algo, {})}
+    for key, value in sorted(config.hyperparams.items()):
+        if key in _DEFAULT_ONLY:
+            if value not in _DEFAULT_ONLY[key]:
+                return (
+                    f"hyperparam {key}={value!r} is not supported (only SB3's default "
+                    f"{_DEFAULT_ONLY[key][0]!r}); train this run with trainer 'sb3'"
+                )
+            continue
+        if key not in allowed:
+            known = ", ".join(sorted([*allowed, *_DEFAULT_ONLY]))
+            return (
+                f"hyperparam {key!r} is not supported for {config.algo.upper()} "
+                f"(supported: {known}); train this run with trainer 'sb3'"
+            )
+        kind = allowed[key]
+        ok = (
+            kind is None
+            or (kind == _NUMBER and _is_number(value))
+            or (kind == "an integer" and isinstance(value, int) and not isinstance(value, bool))
+            or (kind == "true or false" and isinstance(value, bool))
+        )
+        if not ok:
+            return f"hyperparam {key} must be {kind} for the batched trainer, got {value!r}"
+    return None
+
+
+def resolved_hyperparams(config: RunConfig) -> dict[str, Any]:
+    """SB3's defaults for the algorithm, overridden by ``config.hyperparams``."""
+    params = inspect.signature(_algo_class(config.algo).__init__).parameters
+    defaults = {k: p.default for k, p in params.items() if p.default is not inspect.Parameter.empty}
+    return {**defaults, **config.hyperparams}
+
+
+def batch_key(config: RunConfig) -> tuple[Any, ...]:
+    """What runs must share to train in one batch: equal keys can, others cannot."""
+    from .core import GridCore
+
+    core = GridCore(**config.env_options())
+    hp = resolved_hyperparams(config)
+    shared: tuple[Any, ...] = (hp["n_steps"], bool(hp["normalize_advantage"]))
+    if config.algo == "ppo":
+        shared += (hp["batch_size"], hp["n_epochs"])
+    else:
+        shared += (bool(hp["use_rms_prop"]), float(hp["rms_prop_eps"]))
+    obs_size = int(np.prod(core.observation_space.shape))
+    return (config.algo, obs_size, config.n_envs * core.n_agents, *shared, config.threads)
+
+
+def resolve_device(device: str, n_runs: int) -> torch.device:
+    """``"auto"``: CUDA for ``n_runs >= AUTO_CUDA_RUNS`` when available, else the CPU."""
+    if device not in DEVICES:
+        raise ValueError(f"device must be one of {DEVICES}, got {device!r}")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' was asked for, but torch sees no CUDA device here")
+    if device == "auto":
+        use_cuda = torch.cuda.is_available() and n_runs >= AUTO_CUDA_RUNS
+        device = "cuda" if use_cuda else "cpu"
+    return torch.device(device)
+
+
+@dataclass
+class _Run:
+    """One run of a batch: its config, SB3 model, env, evaluation callback and generator."""
+
+    config: RunConfig
+    run_dir: Path
+    model: Any
+    venv: Any
+    callback: ProtocolEval
+    rng: np.random.Generator
+    t0: float = 0.0
+    iteration: int = 0
+    summary: dict[str, Any] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def total(self) -> int:
+        return int(self.model._total_timesteps)
+
+
+def _start_run(config: RunConfig, run_dir: Path, trainer_info: dict[str, Any]) -> _Run:
+    """Clear the run directory and build the run as :func:`crop_marl.train.train` would."""
+    from stable_baselines3.common.logger import configure
+
+    from .vec import make_vec_env
+
+    start_run_dir(config, run_dir, trainer_info)
+    venv = make_vec_env(config.env_options(), config.n_envs, config.seed, backend="native")
+    model = _algo_class(config.algo)(
+        "MlpPolicy", venv, seed=config.seed, device="cpu", verbose=0, **config.hyperparams
+    )
+    model.set_logger(configure(str(run_dir / "tb"), ["tensorboard"]))
+    callback = ProtocolEval(config, run_dir, model.observation_space)
+    return _Run(config, run_dir, model, venv, callback, np.random.default_rng(config.seed))
+
+
+def _check_model(model: Any, where: str) -> None:
+    from gymnasium.spaces import Box, Discrete
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+
+    if not isinstance(model.action_space, Discrete):
+        raise ValueError(f"{where}: the batched trainer needs a Discrete action space")
+    if not isinstance(model.observation_space, Box):
+        raise ValueError(f"{where}: the batched trainer needs a Box observation space")
+    if type(model.policy.features_extractor) is not FlattenExtractor:
+        raise ValueError(f"{where}: the batched trainer needs SB3's FlattenExtractor")
+
+
+def _optimizer_for(stack: StackedActorCritic, optimizer: Any) -> StackedAdam | StackedRMSprop:
+    """The stacked counterpart of an SB3 policy's torch optimizer, with its settings."""
+    d = optimizer.defaults
+    if type(optimizer) is torch.optim.Adam and not (
+        d["weight_decay"] or d["amsgrad"] or d.get("maximize")
+    ):
+        return StackedAdam(stack, eps=d["eps"], betas=tuple(d["betas"]))
+    if type(optimizer) is torch.optim.RMSprop and not (
+        d["weight_decay"] or d["momentum"] or d["centered"] or d.get("maximize")
+    ):
+        return StackedRMSprop(stack, alpha=d["alpha"], eps=d["eps"])
+    raise ValueError(f"the batched trainer has no stacked form of the optimizer {optimizer!r}")
+
+
+class BatchTrainer:
+    """Trains the runs of one batch to the end (see the module docstring).
+
+    Args:
+        runs: the batch's runs, built by :func:`_start_run`, all with one :func:`batch_key`.
+        device: where the stacked networks and rollouts live.
+    """
+
+    def __init__(self, runs: list[_Run], device: torch.device):
+        self.runs = list(runs)
+        self.device = device
+        first = runs[0].model
+        for r in runs:
+            _check_model(r.model, r.config.run_name)
+        self.algo = runs[0].config.algo
+        self.n_steps = int(first.n_steps)
+        self.slots = int(first.env.num_envs)
+        self.obs_shape = tuple(first.observation_space.shape)
+        self.obs_dim = int(np.prod(self.obs_shape))
+        self.stack = StackedActorCritic(len(runs), self.obs_dim, int(first.action_space.n), device)
+        for s, r in enumerate(runs):
+            self.stack.load_sb3(s, r.model.policy)
+        self.optimizer = _optimizer_for(self.stack, first.policy.optimizer)
+        # per run (dim 0), set by train(): the last observations (S, slots, *obs_shape), whether
+        # they start an episode (S, slots), the last step's dones (S, slots)
+        self.obs = np.zeros((0,), dtype=np.int8)
+        self.episode_starts = np.zeros((0,), dtype=np.float32)
+        self.dones = np.zeros((0,), dtype=bool)
+        self._explained: list[float] = []
+
+    # -- the learn() loop ------------------------------------------------------------------------
+
+    def train(self) -> None:
+        """SB3's ``learn()`` for every run: rollouts and updates until each run's budget is spent
+        or its callback stops it; each run is written out the moment it ends."""
+        for r in self.runs:
+            total, callback = r.model._setup_learn(r.config.steps, r.callback)
+            assert callback is r.callback
+            r.t0 = time.perf_counter()
+            callback.on_training_start(locals(), globals())
+        self.obs = np.stack([np.asarray(r.model._last_obs) for r in self.runs])
+        self.episode_starts = np.ones((len(self.runs), self.slots), dtype=np.float32)
+        while self.runs:
+            data = self._collect()
+            if data is None:
+                continue  # every run stopped at the start of this rollout
+            for r in self.runs:
+                r.callback.on_rollout_end()
+                r.iteration += 1
+                r.model._update_current_progress_remaining(r.model.num_timesteps, r.total)
+                if r.iteration % LOG_INTERVAL[self.algo] == 0:
+                    _dump_logs(r.model, r.iteration)
+            self._update(data)
+            ended = [s for s, r in enumerate(self.runs) if r.model.num_timesteps >= r.total]
+            for s in ended:
+                self._finish(s)
+            self._drop(ended)
+
+    # -- rollouts --------------------------------------------------------------------------------
+
+    def _collect(self) -> _Collected | None:
+        """One rollout of ``n_steps`` for every run (SB3's ``collect_rollouts``); None when every
+        run's callback stopped it."""
+        for s, r in enumerate(self.runs):
+            if r.model.num_timesteps >= getattr(r.callback, "next_eval", 0):
+                self.stack.store_sb3(s, r.model.policy)  # an evaluation is due: current params
+            r.callback.on_rollout_start()
+        T, n, dev = self.n_steps, self.slots, self.device
+        S = len(self.runs)
+        buf = _Collected.empty(T, S, n, self.obs_dim, dev)
+        uniforms = np.stack([r.rng.random((T, n), dtype=np.float32) for r in self.runs], axis=1)
+        buf.uniforms = torch.as_tensor(uniforms, device=dev)
+        for t in range(T):
+            S = len(self.runs)
+            x = buf.obs[t]
+            x[..., : self.obs_dim].copy_(torch.from_numpy(self.obs.reshape(S, n, self.obs_dim)))
+            with torch.no_grad():
+                logits, values = self.stack.forward(x)
+                actions, log_probs = _sample(logits, buf.uniforms[t])
+            buf.actions[t], buf.values[t], buf.log_probs[t] = actions, values, log_probs
+            host_actions = actions.cpu().numpy()
+            new_obs = np.empty_like(self.obs)
+            rewards = np.empty((S, n), dtype=np.float32)
+            dones = np.empty((S, n), dtype=bool)
+            stopped, bootstrap = [], []
+            for s, r in enumerate(self.runs):
+                o, rew, d, infos = r.venv.step(host_actions[s])
+                new_obs[s], rewards[s], dones[s] = o, rew, d
+                r.model.num_timesteps += n
+                if not r.callback.on_step():
+                    stopped.append(s)  # learn() returns at once: nothing of this step is kept
+                    continue
+                r.model._update_info_buffer(infos, d)
+                for i in np.flatnonzero(d):
+                    info = infos[i]
+                    last = info.get("terminal_observation")
+                    if last is not None and info.get("TimeLimit.truncated", False):
+                        bootstrap.append((s, i, last))
+            if bootstrap:
+                self._bootstrap(rewards, bootstrap)
+            buf.rewards[t], buf.episode_starts[t] = rewards, self.episode_starts
+            for s in stopped:
+                self._finish(s)
+            self.obs, self.episode_starts, self.dones = new_obs, dones.astype(np.float32), dones
+            if stopped:
+                keep = self._drop(stopped)
+                if not self.runs:
+                    return None
+                buf.keep(keep)
+        return self._finish_rollout(buf)
+
+    def _bootstrap(self, rewards: NDArray[np.float32], items: list[tuple[int, int, Any]]) -> None:
+        """SB3's timeout bootstrap: ``reward += γ · V(terminal observation)`` where the step
+        limit, not the episode, ended a slot."""
+        runs = torch.as_tensor([s for s, _, _ in items], device=self.device)
+        obs = np.stack([np.asarray(last).reshape(-1) for _, _, last in items])
+        x = torch.ones(len(items), self.obs_dim + 1, device=self.device)
+        x[:, : self.obs_dim] = torch.from_numpy(obs)
+        with torch.no_grad():
+            values = self.stack.values_of(runs, x).cpu().numpy()
+        for (s, i, _), v in zip(items, values, strict=True):
+            rewards[s, i] += np.float32(self.runs[s].model.gamma) * v
+
+    def _finish_rollout(self, buf: _Collected) -> Rollout:
+        """Values after the last step, GAE, and the rollout in SB3's sample order."""
+        S, n, D = len(self.runs), self.slots, self.obs_dim
+        x = torch.ones(S, n, D + 1, device=self.device)
+        x[..., :D] = torch.from_numpy(self.obs.reshape(S, n, D))
+        with torch.no_grad():
+            _, last_values = self.stack.forward(x)
+        gammas = np.array([[r.model.gamma] for r in self.runs])
+        lambdas = np.array([[r.model.gae_lambda] for r in self.runs])
+        values = buf.values.cpu().numpy()
+        advantages, returns = gae(
+            buf.rewards,
+            values,
+            buf.episode_starts,
+            last_values.cpu().numpy(),
+            self.dones.astype(np.float32),
+            gammas,
+            lambdas,
+        )
+        self._explained = [
+            _explained_variance(values[:, s], returns[:, s]) for s in range(len(self.runs))
+        ]
+        dev = self.device
+        return Rollout(
+            obs=flatten_steps(buf.obs).contiguous(),
+            actions=flatten_steps(buf.actions).contiguous(),
+            log_probs=flatten_steps(buf.log_probs).contiguous(),
+            values=flatten_steps(buf.values).contiguous(),
+            advantages=flatten_steps(torch.as_tensor(advantages, device=dev)).contiguous(),
+            returns=flatten_steps(torch.as_tensor(returns, device=dev)).contiguous(),
+        )
+
+    # -- updates ---------------------------------------------------------------------------------
+
+    def _update(self, data: Rollout) -> None:
+        """One ``train()`` of every run, with the settings its SB3 model holds right now."""
+        models = [r.model for r in self.runs]
+        progress = [m._current_progress_remaining for m in models]
+        lr = np.array([m.lr_schedule(p) for m, p in zip(models, progress, strict=True)])
+        common = {
+            "ent_coef": np.array([float(m.ent_coef) for m in models]),
+            "vf_coef": np.array([float(m.vf_coef) for m in models]),
+            "max_grad_norm": np.array([float(m.max_grad_norm) for m in models]),
+        }
+        first = models[0]
+        if self.algo == "ppo":
+            clip = np.array([m.clip_range(p) for m, p in zip(models, progress, strict=True)])
+            settings = PPOSettings(
+                lr=lr,
+                clip_range=clip,
+                n_epochs=int(first.n_epochs),
+                batch_size=int(first.batch_size),
+                normalize_advantage=bool(first.normalize_advantage),
+                **common,
+            )
+            N = data.actions.shape[1]
+            perms = np.stack(
+                [np.stack([r.rng.permutation(N) for r in self.runs]) for _ in range(first.n_epochs)]
+            )
+            stats = ppo_update(self.stack, self.optimizer, data, settings, perms)
+            updates = int(first.n_epochs)
+        else:
+            a2c = A2CSettings(lr=lr, normalize_advantage=bool(first.normalize_advantage), **common)
+            stats = a2c_update(self.stack, self.optimizer, data, a2c)
+            updates = 1
+        for s, (r, m) in enumerate(zip(self.runs, models, strict=True)):
+            m._n_updates += updates
+            r.extra["lr"] = float(lr[s])
+            logger = m.logger
+            for key, values in stats.values.items():
+                logger.record(key, float(values[s]))
+            logger.record("train/explained_variance", self._explained[s])
+            logger.record("train/n_updates", m._n_updates, exclude="tensorboard")
+
+    # -- ending runs -----------------------------------------------------------------------------
+
+    def _finish(self, s: int) -> None:
+        """End run ``s`` as ``learn()`` ends: final evaluation (if due), then the run directory."""
+        r = self.runs[s]
+        self.stack.store_sb3(s, r.model.policy)
+        r.callback.on_training_end()
+        wall = time.perf_counter() - r.t0
+        policy = r.model.policy
+        lr = r.extra.get("lr", float(r.model.lr_schedule(1.0)))
+        policy.optimizer.load_state_dict(self.optimizer.sb3_state(s, policy, lr))
+        r.model._last_obs = self.obs[s].copy()
+        r.summary = finish_run_dir(r.config, r.run_dir, r.model, r.callback, wall)
+        r.venv.close()
+        write_atomic(r.run_dir / "done", time.strftime("%Y-%m-%dT%H:%M:%S\n"))
+
+    def _drop(self, ended: list[int]) -> list[int]:
+        """Remove the runs ``ended`` from the batch; returns the indices kept."""
+        keep = [s for s in range(len(self.runs)) if s not in set(ended)]
+        if ended and keep:
+            self.stack = self.stack.select(keep)
+            self.optimizer = self.optimizer.select(self.stack, keep)
+            self.obs, self.episode_starts = self.obs[keep], self.episode_starts[keep]
+            self.dones = self.dones[keep]
+        self.runs = [self.runs[s] for s in keep]
+        return keep
+
+
+@dataclass
+class _Collected:
+    """A rollout being collected: (n_steps, S, slots, ...) arrays, device and host."""
+
+    obs: torch.Tensor  # float, with the column of ones
+    actions: torch.Tensor
+    values: torch.Tensor
+    log_probs: torch.Tensor
+    rewards: NDArray[np.float32]
+    episode_starts: NDArray[np.float32]
+    uniforms: torch.Tensor
+
+    @classmethod
+    def empty(cls, T: int, S: int, n: int, D: int, device: torch.device) -> _Collected:
+        return cls(
+            obs=torch.ones(T, S, n, D + 1, device=device),
+            actions=torch.zeros(T, S, n, dtype=torch.long, device=device),
+            values=torch.zeros(T, S, n, device=device),
+            log_probs=torch.zeros(T, S, n, device=device),
+            rewards=np.zeros((T, S, n), dtype=np.float32),
+            episode_starts=np.zeros((T, S, n), dtype=np.float32),
+            uniforms=torch.zeros(T, S, n, device=device),
+        )
+
+    def keep(self, runs: list[int]) -> None:
+        index = torch.as_tensor(runs, device=self.obs.device)
+        for name in ("obs", "actions", "values", "log_probs", "uniforms"):
+            setattr(self, name, getattr(self, name).index_select(1, index))
+        self.rewards, self.episode_starts = self.rewards[:, runs], self.episode_starts[:, runs]
+
+
+def _dump_logs(model: Any, iteration: int) -> None:
+    """SB3's per-iteration log dump (``dump_logs`` from SB3 2.6 on, ``_dump_logs`` before)."""
+    dump = getattr(model, "dump_logs", None) or model._dump_logs
+    dump(iteration)
+
+
+def _sample(logits: torch.Tensor, uniforms: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Categorical draws by inverse CDF: (S, n, A) logits and (S, n) uniforms in [0, 1) →
+    actions (S, n) and their log-probabilities (S, n)."""
+    log_softmax = torch.log_softmax(logits, -1)
+    cdf = log_softmax.exp().cumsum(-1)
+    actions = (cdf <= uniforms[..., None]).sum(-1).clamp_(max=logits.shape[-1] - 1)
+    return actions, torch.gather(log_softmax, 2, actions[..., None])[..., 0]
+
+
+def _explained_variance(values: NDArray[np.float32], returns: NDArray[np.float32]) -> float:
+    from stable_baselines3.common.utils import explained_variance
+
+    return float(explained_variance(values.reshape(-1), returns.reshape(-1)))
+
+
+def train_batch(
+    configs: Sequence[RunConfig],
+    run_dirs: Sequence[str | Path],
+    device: str = "auto",
+    force: bool = False,
+) -> list[dict[str, Any]]:
+    """Train ``configs`` (each into its ``run_dirs`` entry) together; return their summaries.
+
+    Finished run directories are left alone (their summaries returned) unless ``force``;
+    unfinished ones are cleared and trained from scratch. Runs must share :func:`batch_key`.
+
+    Raises:
+        ValueError: a bad config, one the batched trainer does not support, or runs that cannot
+            share a batch (naming the first that differs).
+    """
+    if len(configs) != len(run_dirs):
+        raise ValueError(f"{len(configs)} configs for {len(run_dirs)} run directories")
+    if not configs:
+        return []
+    for config in configs:
+        config.validate()
+        reason = unsupported(config)
+        if reason:
+            raise ValueError(f"{config.run_name}: {reason}")
+    keys = [batch_key(c) for c in configs]
+    for config, key in zip(configs, keys, strict=True):
+        if key != keys[0]:
+            raise ValueError(
+                f"{config.run_name} cannot share a batch with {configs[0].run_name}: "
+                f"(algo, obs size, slots, shared hyperparams, threads) {key} != {keys[0]}"
+            )
+    paths = [Path(p) for p in run_dirs]
+    summaries: list[dict[str, Any] | None] = [None] * len(configs)
+    todo = []
+    for i, path in enumerate(paths):
+        if is_finished(path) and not force:
+            summaries[i] = json.loads((path / "summary.json").read_text())
+        else:
+            todo.append(i)
+    if todo:
+        torch.set_num_threads(configs[todo[0]].threads)
+        dev = resolve_device(device, len(todo))
+        info = {
+            "name": "batched",
+            "device": str(dev),
+            "vec": "native",
+            "batch": [configs[i].run_name for i in todo],
+        }
+        runs = [_start_run(configs[i], paths[i], info) for i in todo]
+        BatchTrainer(runs, dev).train()
+        for i, r in zip(todo, runs, strict=True):
+            summaries[i] = r.summary
+    assert all(s is not None for s in summaries)
+    return [s for s in summaries if s is not None]
+
+
+__all__ = [
+    "AUTO_CUDA_RUNS",
+    "DEVICES",
+    "BatchTrainer",
+    "batch_key",
+    "resolve_device",
+    "resolved_hyperparams",
+    "train_batch",
+    "unsupported",
+]

@@ -1,0 +1,688 @@
+"""S actor-critics of SB3's ``MlpPolicy`` as stacked parameters, and PPO/A2C updates over all S.
+
+SB3's ``MlpPolicy`` for a discrete action space (what every run here trains) is two separate MLPs
+on the flattened float observation: a policy net ``D → 64 → 64`` (tanh) with an action head
+``64 → A`` (logits of a categorical), and a value net ``D → 64 → 64`` (tanh) with a value head
+``64 → 1``. :class:`StackedActorCritic` holds S such parameter sets and evaluates all of them in a
+few batched matrix products, so one Python-level step costs about the same for 1 run as for 8.
+
+Layout (all in one flat float tensor ``theta``; biases ride as an extra input row fed a constant 1,
+so every layer is one ``bmm``):
+
+- ``w1``: ``(S, D + 1, 2H)``, columns ``[:H]`` the policy net's first layer, ``[H:]`` the value
+  net's, the last row their biases;
+- ``w2``: ``(2S, H + 1, H)``, nets ``[:S]`` the policy nets' second layers, ``[S:]`` the value
+  nets';
+- ``w3``: ``(2S, H + 1, A)``, ``[:S]`` the action heads, ``[S:]`` the value heads in column 0
+  (the other columns stay exactly 0: nothing reads them, so their gradient is 0 and neither Adam
+  nor RMSprop moves them).
+
+Weights are stored ``(in, out)`` (the transpose of ``torch.nn.Linear.weight``). Gradients are
+computed by hand into ``grad`` (same layout), without autograd: the per-op overhead of autograd
+and ``torch.optim`` is most of an SB3 minibatch step at these sizes. :func:`ppo_update` and
+:func:`a2c_update` are SB3's ``PPO.train()`` and ``A2C.train()`` for each run independently
+(tests/test_stacked.py checks them against SB3 to float tolerance).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+HIDDEN = 64
+"""SB3's default ``net_arch`` for on-policy algorithms: ``dict(pi=[64, 64], vf=[64, 64])``."""
+
+
+class StackedActorCritic:
+    """S parameter sets of SB3's ``MlpPolicy`` (see the module docstring for the layout).
+
+    Args:
+        n_runs: S.
+        obs_dim: D, the flattened observation size.
+        n_actions: A, the size of the ``Discrete`` action space.
+        device: where the parameters live.
+
+    Parameters start at zero: load each run's from an SB3 policy with :meth:`load_sb3`.
+    """
+
+    def __init__(self, n_runs: int, obs_dim: int, n_actions: int, device: str | torch.device):
+        self.S, self.D, self.A, self.H = n_runs, obs_dim, n_actions, HIDDEN
+        self.device = torch.device(device)
+        S, D, A, H = n_runs, obs_dim, n_actions, HIDDEN
+        self.shapes = {"w1": (S, D + 1, 2 * H), "w2": (2 * S, H + 1, H), "w3": (2 * S, H + 1, A)}
+        self.sizes = {k: math.prod(v) for k, v in self.shapes.items()}
+        total = sum(self.sizes.values())
+        self.theta = torch.zeros(total, device=self.device)
+        self.grad = torch.zeros(total, device=self.device)
+        self.w1, self.w2, self.w3 = self._views(self.theta)
+        self.g1, self.g2, self.g3 = self._views(self.grad)
+        self._buffers: dict[int, dict[str, torch.Tensor]] = {}
+
+    def _views(self, flat: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        out, start = [], 0
+        for key, shape in self.shapes.items():
+            out.append(flat[start : start + self.sizes[key]].view(shape))
+            start += self.sizes[key]
+        return tuple(out)
+
+    def run_blocks(self, flat: torch.Tensor) -> list[torch.Tensor]:
+        """``flat`` (laid out as ``theta``) as blocks whose dim 1 is the run: (k, S, n)."""
+        w1, w2, w3 = self._views(flat)
+        S = self.S
+        return [w1.view(1, S, -1), w2.view(2, S, -1), w3.view(2, S, -1)]
+
+    # -- SB3 policies in and out ---------------------------------------------------------------
+
+    def _sb3_pairs(self, s: int, policy: Any) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """(our view, SB3 tensor in our orientation) for every parameter of run ``s``."""
+        H = self.H
+        pi, vf = policy.mlp_extractor.policy_net, policy.mlp_extractor.value_net
+        if len(pi) != 4 or len(vf) != 4:
+            raise ValueError("the SB3 policy is not MlpPolicy's default 64x64 tanh architecture")
+        pairs = [
+            (self.w1[s, :-1, :H], pi[0].weight.T),
+            (self.w1[s, -1, :H], pi[0].bias),
+            (self.w1[s, :-1, H:], vf[0].weight.T),
+            (self.w1[s, -1, H:], vf[0].bias),
+            (self.w2[s, :-1], pi[2].weight.T),
+            (self.w2[s, -1], pi[2].bias),
+            (self.w2[self.S + s, :-1], vf[2].weight.T),
+            (self.w2[self.S + s, -1], vf[2].bias),
+            (self.w3[s, :-1], policy.action_net.weight.T),
+            (self.w3[s, -1], policy.action_net.bias),
+            (self.w3[self.S + s, :-1, :1], policy.value_net.weight.T),
+            (self.w3[self.S + s, -1, :1], policy.value_net.bias),
+        ]
+        for ours, theirs in pairs:
+            if ours.shape != theirs.shape:
+                raise ValueError(
+                    f"SB3 policy parameter of shape {tuple(theirs.shape)} does not fit "
+                    f"{tuple(ours.shape)}: not an MlpPolicy for obs dim {self.D}, {self.A} actions"
+                )
+        return pairs
+
+    def load_sb3(self, s: int, policy: Any) -> None:
+        """Copy an SB3 ``ActorCriticPolicy``'s parameters into run ``s``."""
+        with torch.no_grad():
+            for ours, theirs in self._sb3_pairs(s, policy):
+                ours.copy_(theirs)
+
+    def store_sb3(self, s: int, policy: Any) -> None:
+        """Copy run ``s``'s parameters into an SB3 ``ActorCriticPolicy``."""
+        with torch.no_grad():
+            for ours, theirs in self._sb3_pairs(s, policy):
+                theirs.copy_(ours)
+
+    def sb3_order(self, s: int, policy: Any, flat: torch.Tensor) -> list[torch.Tensor]:
+        """Run ``s``'s slice of ``flat`` (e.g. an optimizer state laid out as ``theta``) as tensors
+        in the order and orientation of ``policy.parameters()``."""
+        views = dict(zip(("w1", "w2", "w3"), self._views(flat), strict=True))
+        H, S = self.H, self.S
+        w1, w2, w3 = views["w1"], views["w2"], views["w3"]
+        by_param = {
+            id(p): t
+            for p, t in (
+                (policy.mlp_extractor.policy_net[0].weight, w1[s, :-1, :H].T),
+                (policy.mlp_extractor.policy_net[0].bias, w1[s, -1, :H]),
+                (policy.mlp_extractor.policy_net[2].weight, w2[s, :-1].T),
+                (policy.mlp_extractor.policy_net[2].bias, w2[s, -1]),
+                (policy.mlp_extractor.value_net[0].weight, w1[s, :-1, H:].T),
+                (policy.mlp_extractor.value_net[0].bias, w1[s, -1, H:]),
+                (policy.mlp_extractor.value_net[2].weight, w2[S + s, :-1].T),
+                (policy.mlp_extractor.value_net[2].bias, w2[S + s, -1]),
+                (policy.action_net.weight, w3[s, :-1].T),
+                (policy.action_net.bias, w3[s, -1]),
+                (policy.value_net.weight, w3[S + s, :-1, :1].T),
+                (policy.value_net.bias, w3[S + s, -1, :1]),
+            )
+        }
+        return [by_param[id(p)].contiguous() for p in policy.parameters()]
+
+    def select(self, keep: list[int]) -> StackedActorCritic:
+        """A new stack of the runs ``keep`` (in that order), parameters copied."""
+        out = StackedActorCritic(len(keep), self.D, self.A, self.device)
+        index = torch.as_tensor(keep, device=self.device)
+        for dst, src in zip(out.run_blocks(out.theta), self.run_blocks(self.theta), strict=True):
+            dst.copy_(src.index_select(1, index))
+        return out
+
+    # -- forward passes ------------------------------------------------------------------------
+
+    def _scratch(self, n: int) -> dict[str, torch.Tensor]:
+        """Work buffers for batches of ``n`` samples per run (kept: shapes repeat every step)."""
+        bufs = self._buffers.get(n)
+        if bufs is None:
+            S, H, A, dev = self.S, self.H, self.A, self.device
+            h1 = torch.ones(2, S, n, H + 1, device=dev)  # last column: the constant 1 (bias)
+            h2 = torch.ones(2 * S, n, H + 1, device=dev)
+            bufs = {
+                "h1": h1,
+                "h2": h2,
+                "dout": torch.zeros(2 * S, n, A, device=dev),
+                "dpre1": torch.empty(S, n, 2, H, device=dev),
+            }
+            self._buffers[n] = bufs
+        return bufs
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Logits and values of every run for its own batch.
+
+        Args:
+            x: (S, n, D + 1) float observations with a last column of ones.
+
+        Returns:
+            logits (S, n, A) and values (S, n), views of work buffers that the next forward pass
+            of the same ``n`` overwrites.
+        """
+        S, H = self.S, self.H
+        n = x.shape[1]
+        bufs = self._scratch(n)
+        h1, h2 = bufs["h1"], bufs["h2"]
+        pre1 = torch.bmm(x, self.w1)  # (S, n, 2H): both nets' first layers at once
+        # tanh writes each net's half into its own slab of h1: (S, n, 2, H) → (2, S, n, H)
+        torch.tanh(pre1.view(S, n, 2, H).permute(2, 0, 1, 3), out=h1[..., :H])
+        torch.tanh(torch.bmm(h1.view(2 * S, n, H + 1), self.w2), out=h2[..., :H])
+        out = torch.bmm(h2, self.w3)
+        return out[:S], out[S:, :, 0]
+
+    def backward(self, x: torch.Tensor, dlogits: torch.Tensor, dvalues: torch.Tensor) -> None:
+        """Gradients into ``grad`` of a loss given its gradients w.r.t. the last :meth:`forward`'s
+        outputs (which must have been for this ``x``).
+
+        Args:
+            x: (S, n, D + 1) the forward pass's input.
+            dlogits: (S, n, A).
+            dvalues: (S, n).
+        """
+        S, H = self.S, self.H
+        n = x.shape[1]
+        bufs = self._scratch(n)
+        h1, h2, dout, dpre1 = bufs["h1"], bufs["h2"], bufs["dout"], bufs["dpre1"]
+        dout[:S].copy_(dlogits)
+        dout[S:, :, 0].copy_(dvalues)
+        torch.bmm(h2.transpose(1, 2), dout, out=self.g3)
+        dh = torch.bmm(dout, self.w3[:, :H].transpose(1, 2))
+        t2 = h2[..., :H]
+        dh = torch.addcmul(dh, dh * t2, t2, value=-1)  # tanh' = 1 - tanh²
+        torch.bmm(h1.view(2 * S, n, H + 1).transpose(1, 2), dh, out=self.g2)
+        dh = torch.bmm(dh, self.w2[:, :H].transpose(1, 2)).view(2, S, n, H)
+        t1 = h1[..., :H]
+        torch.addcmul(dh, dh * t1, t1, value=-1, out=dpre1.permute(2, 0, 1, 3))
+        torch.bmm(x.transpose(1, 2), dpre1.view(S, n, 2 * H), out=self.g1)
+
+    def values_of(self, runs: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Values of single observations, each under its own run's value net.
+
+        Args:
+            runs: (k,) int64 run indices.
+            x: (k, D + 1) float observations with a last column of ones.
+
+        Returns:
+            (k,) values.
+        """
+        H = self.H
+        w1 = self.w1.index_select(0, runs)[:, :, H:]
+        w2 = self.w2.index_select(0, runs + self.S)
+        w3 = self.w3.index_select(0, runs + self.S)[:, :, :1]
+        h = torch.bmm(x[:, None, :], w1).tanh_()
+        h = torch.bmm(torch.cat([h, torch.ones_like(h[..., :1])], 2), w2).tanh_()
+        return torch.bmm(torch.cat([h, torch.ones_like(h[..., :1])], 2), w3).view(-1)
+
+    def clip_grad_norm(self, max_norm: torch.Tensor) -> torch.Tensor:
+        """Scale each run's gradient to norm at most ``max_norm`` (S,), as
+        ``torch.nn.utils.clip_grad_norm_`` does per model; returns the norms before (S,)."""
+        squares = None
+        for block in self.run_blocks(self.grad):
+            part = (block * block).sum((0, 2))
+            squares = part if squares is None else squares + part
+        norms = squares.sqrt()
+        coef = (max_norm / (norms + 1e-6)).clamp_(max=1.0)
+        for block in self.run_blocks(self.grad):
+            block.mul_(coef.view(1, -1, 1))
+        return norms
+
+
+def with_ones(x: torch.Tensor) -> torch.Tensor:
+    """``x`` (..., D) with a last column of ones appended (the bias input)."""
+    return torch.cat([x, torch.ones_like(x[..., :1])], -1)
+
+
+# -- optimizers over the flat parameters ---------------------------------------------------------
+
+
+class PerRun:
+    """A per-run value (S,) spread over every element of a tensor laid out as ``theta``; cached
+    until the values change (learning rates change only with a schedule)."""
+
+    def __init__(self, model: StackedActorCritic):
+        self.model = model
+        self._key: tuple[float, ...] | None = None
+        self._elements = torch.empty_like(model.theta)
+
+    def __call__(self, values: NDArray[np.float64]) -> torch.Tensor:
+        key = tuple(float(v) for v in values)
+        if key != self._key:
+            per_run = torch.as_tensor(values, dtype=torch.float32, device=self.model.device)
+            for block in self.model.run_blocks(self._elements):
+                block.copy_(per_run.view(1, -1, 1).expand_as(block))
+            self._key = key
+        return self._elements
+
+
+class StackedAdam:
+    """``torch.optim.Adam`` (no weight decay, not amsgrad) on every run's parameters at once, with
+    a learning rate per run. All runs step together (one step count)."""
+
+    def __init__(self, model: StackedActorCritic, eps: float, betas: tuple[float, float]):
+        self.model, self.eps, self.betas = model, float(eps), betas
+        self.exp_avg = torch.zeros_like(model.theta)
+        self.exp_avg_sq = torch.zeros_like(model.theta)
+        self.step_count = 0
+        self._step = torch.zeros((), dtype=torch.float32, device=model.device)
+        self._per_run = PerRun(model)
+
+    def step(self, lr: NDArray[np.float64]) -> None:
+        """One Adam step with learning rates ``lr`` (S,)."""
+        model = self.model
+        self.step_count += 1
+        self._step.add_(1)
+        beta1, beta2 = self.betas
+        if np.all(lr == lr[0]):
+            # torch's fused kernel (what fast_torch gives SB3): one call for all runs' parameters
+            torch._fused_adam_(
+                [model.theta],
+                [model.grad],
+                [self.exp_avg],
+                [self.exp_avg_sq],
+                [],
+                [self._step],
+                lr=float(lr[0]),
+                beta1=beta1,
+                beta2=beta2,
+                weight_decay=0.0,
+                eps=self.eps,
+                amsgrad=False,
+                maximize=False,
+            )
+            return
+        # learning rates that differ between runs: torch's single-tensor Adam, step size per run
+        self.exp_avg.lerp_(model.grad, 1 - beta1)
+        self.exp_avg_sq.mul_(beta2).addcmul_(model.grad, model.grad, value=1 - beta2)
+        bias1 = 1 - beta1**self.step_count
+        bias2_sqrt = (1 - beta2**self.step_count) ** 0.5
+        denom = (self.exp_avg_sq.sqrt() / bias2_sqrt).add_(self.eps)
+        model.theta.sub_(self.exp_avg / denom * self._per_run(np.asarray(lr) / bias1))
+
+    def select(self, model: StackedActorCritic, keep: list[int]) -> StackedAdam:
+        """The state of the runs ``keep`` for ``model`` (their stack, from :meth:`select`)."""
+        out = StackedAdam(model, self.eps, self.betas)
+        out.step_count = self.step_count
+        out._step.fill_(self.step_count)
+        _select_state(self.model, model, keep, [(self.exp_avg, out.exp_avg)])
+        _select_state(self.model, model, keep, [(self.exp_avg_sq, out.exp_avg_sq)])
+        return out
+
+    def sb3_state(self, s: int, policy: Any, lr: float) -> dict[str, Any]:
+        """Run ``s``'s state as ``state_dict()`` of a torch Adam over ``policy.parameters()``."""
+        avg = self.model.sb3_order(s, policy, self.exp_avg)
+        avg_sq = self.model.sb3_order(s, policy, self.exp_avg_sq)
+        state = {
+            i: {"step": torch.tensor(float(self.step_count)), "exp_avg": a, "exp_avg_sq": b}
+            for i, (a, b) in enumerate(zip(avg, avg_sq, strict=True))
+        }
+        return _with_state(policy.optimizer.state_dict(), state, lr)
+
+
+class StackedRMSprop:
+    """``torch.optim.RMSprop`` (no momentum, not centered, no weight decay) per run, as SB3's A2C
+    configures it (``alpha``, ``eps``), with a learning rate per run."""
+
+    def __init__(self, model: StackedActorCritic, alpha: float, eps: float):
+        self.model, self.alpha, self.eps = model, float(alpha), float(eps)
+        self.square_avg = torch.zeros_like(model.theta)
+        self.step_count = 0
+        self._per_run = PerRun(model)
+
+    def step(self, lr: NDArray[np.float64]) -> None:
+        """One RMSprop step with learning rates ``lr`` (S,)."""
+        model = self.model
+        self.step_count += 1
+        grad = model.grad
+        self.square_avg.mul_(self.alpha).addcmul_(grad, grad, value=1 - self.alpha)
+        avg = self.square_avg.sqrt().add_(self.eps)
+        if np.all(lr == lr[0]):
+            model.theta.addcdiv_(grad, avg, value=-float(lr[0]))
+        else:
+            model.theta.sub_(grad / avg * self._per_run(lr))
+
+    def select(self, model: StackedActorCritic, keep: list[int]) -> StackedRMSprop:
+        """The state of the runs ``keep`` for ``model`` (their stack, from :meth:`select`)."""
+        out = StackedRMSprop(model, self.alpha, self.eps)
+        out.step_count = self.step_count
+        _select_state(self.model, model, keep, [(self.square_avg, out.square_avg)])
+        return out
+
+    def sb3_state(self, s: int, policy: Any, lr: float) -> dict[str, Any]:
+        """Run ``s``'s state as ``state_dict()`` of a torch RMSprop over ``policy.parameters()``."""
+        avg = self.model.sb3_order(s, policy, self.square_avg)
+        state = {
+            i: {"step": torch.tensor(float(self.step_count)), "square_avg": a}
+            for i, a in enumerate(avg)
+        }
+        return _with_state(policy.optimizer.state_dict(), state, lr)
+
+
+def _select_state(
+    old: StackedActorCritic,
+    new: StackedActorCritic,
+    keep: list[int],
+    pairs: list[tuple[torch.Tensor, torch.Tensor]],
+) -> None:
+    index = torch.as_tensor(keep, device=old.device)
+    for src_flat, dst_flat in pairs:
+        for dst, src in zip(new.run_blocks(dst_flat), old.run_blocks(src_flat), strict=True):
+            dst.copy_(src.index_select(1, index))
+
+
+def _with_state(template: dict[str, Any], state: dict[int, Any], lr: float) -> dict[str, Any]:
+    groups = [{**g, "lr": lr} for g in template["param_groups"]]
+    return {"state": state, "param_groups": groups}
+
+
+# -- the algorithms ------------------------------------------------------------------------------
+
+
+@dataclass
+class Rollout:
+    """One rollout of every run, in SB3's ``RolloutBuffer`` order after ``swap_and_flatten``:
+    sample ``i = slot · n_steps + t``.
+
+    Attributes:
+        obs: (S, N, D + 1) float observations with a column of ones.
+        actions: (S, N) int64.
+        log_probs: (S, N) the behaviour policy's log-probabilities of ``actions``.
+        values: (S, N) its values.
+        advantages: (S, N) GAE advantages.
+        returns: (S, N) ``advantages + values``.
+    """
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    log_probs: torch.Tensor
+    values: torch.Tensor
+    advantages: torch.Tensor
+    returns: torch.Tensor
+
+
+def gae(
+    rewards: NDArray[np.float32],
+    values: NDArray[np.float32],
+    episode_starts: NDArray[np.float32],
+    last_values: NDArray[np.float32],
+    dones: NDArray[np.float32],
+    gamma: NDArray[np.float32],
+    gae_lambda: NDArray[np.float32],
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """SB3's ``RolloutBuffer.compute_returns_and_advantage`` for every run at once.
+
+    Args:
+        rewards, values, episode_starts: (n_steps, S, slots) float32, as SB3's buffer holds them
+            (rewards with the timeout bootstrap already added).
+        last_values: (S, slots) values of the observation after the last step.
+        dones: (S, slots) whether the last step ended its episode.
+        gamma, gae_lambda: (S, 1) per run.
+
+    Returns:
+        advantages and returns, (n_steps, S, slots) float32.
+    """
+    n_steps = rewards.shape[0]
+    advantages = np.zeros_like(rewards)
+    last = np.zeros_like(last_values)
+    # as SB3 computes it: the product in double precision, then one rounding to float32
+    decay = (np.asarray(gamma, np.float64) * np.asarray(gae_lambda, np.float64)).astype(np.float32)
+    gamma = np.asarray(gamma).astype(np.float32)
+    for step in reversed(range(n_steps)):
+        if step == n_steps - 1:
+            next_non_terminal = 1.0 - dones.astype(np.float32)
+            next_values = last_values
+        else:
+            next_non_terminal = 1.0 - episode_starts[step + 1]
+            next_values = values[step + 1]
+        delta = rewards[step] + gamma * next_values * next_non_terminal - values[step]
+        last = delta + decay * next_non_terminal * last
+        advantages[step] = last
+    return advantages, advantages + values
+
+
+def flatten_steps(arr: torch.Tensor) -> torch.Tensor:
+    """(n_steps, S, slots, ...) → (S, slots · n_steps, ...), SB3's ``swap_and_flatten`` per run."""
+    n_steps, S, slots = arr.shape[:3]
+    return arr.permute(1, 2, 0, *range(3, arr.dim())).reshape(S, slots * n_steps, *arr.shape[3:])
+
+
+@dataclass
+class PPOSettings:
+    """PPO's per-update settings, one value per run where runs may differ ((S,) arrays).
+
+    Attributes:
+        lr: learning rates this update (SB3 evaluates its schedule before each update).
+        clip_range: the surrogate's clip range.
+        ent_coef, vf_coef: loss weights.
+        max_grad_norm: per-run gradient norm bound.
+        n_epochs, batch_size: shared by all runs (they fix the data's shape).
+        normalize_advantage: per-minibatch advantage normalisation (shared).
+    """
+
+    lr: NDArray[np.float64]
+    clip_range: NDArray[np.float64]
+    ent_coef: NDArray[np.float64]
+    vf_coef: NDArray[np.float64]
+    max_grad_norm: NDArray[np.float64]
+    n_epochs: int
+    batch_size: int
+    normalize_advantage: bool = True
+
+
+def _column(values: NDArray[np.float64], device: torch.device) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(values, dtype=np.float32), device=device).view(-1, 1, 1)
+
+
+def _minibatches(n: int, batch_size: int) -> list[slice]:
+    return [slice(start, min(start + batch_size, n)) for start in range(0, n, batch_size)]
+
+
+def _normalized(adv: torch.Tensor, batches: list[slice]) -> torch.Tensor:
+    """Each minibatch's advantages normalised by its own mean and (unbiased) std, as SB3 does
+    (a minibatch of one sample is left as is)."""
+    S, n = adv.shape
+    out = torch.empty_like(adv)
+    full = [b for b in batches if b.stop - b.start == batches[0].stop - batches[0].start]
+    size = batches[0].stop - batches[0].start
+    whole = len(full) * size
+    if size > 1:
+        chunk = adv[:, :whole].view(S, len(full), size)
+        mean, std = chunk.mean(-1, keepdim=True), chunk.std(-1, keepdim=True)
+        out[:, :whole] = ((chunk - mean) / (std + 1e-8)).view(S, whole)
+    else:
+        out[:, :whole] = adv[:, :whole]
+    if whole < n:
+        rest = adv[:, whole:]
+        if n - whole > 1:
+            rest = (rest - rest.mean(-1, keepdim=True)) / (rest.std(-1, keepdim=True) + 1e-8)
+        out[:, whole:] = rest
+    return out
+
+
+@dataclass
+class UpdateStats:
+    """What SB3 logs after an update, per run (S,) arrays."""
+
+    values: dict[str, NDArray[np.float64]]
+
+
+def ppo_update(
+    model: StackedActorCritic,
+    optimizer: StackedAdam,
+    data: Rollout,
+    settings: PPOSettings,
+    permutations: NDArray[np.int64],
+) -> UpdateStats:
+    """SB3's ``PPO.train()`` for every run: ``n_epochs`` passes over its rollout in minibatches of
+    ``batch_size`` drawn through its own permutation, clipped surrogate (no value clipping),
+    per-minibatch advantage normalisation, ``vf_coef``·MSE value loss, ``ent_coef``·entropy,
+    per-run gradient-norm clipping, one optimizer step per minibatch.
+
+    Args:
+        permutations: (n_epochs, S, N) the sample order of each epoch of each run (SB3 draws
+            ``np.random.permutation(N)`` at each epoch's start).
+
+    Returns:
+        the figures SB3 logs, per run (means over minibatches; approx_kl over the last epoch).
+    """
+    S, N = data.actions.shape
+    device = model.device
+    batches = _minibatches(N, settings.batch_size)
+    clip = np.asarray(settings.clip_range, dtype=np.float64)
+    lo, hi = _column(1 - clip, device), _column(1 + clip, device)
+    vf2 = _column(2 * np.asarray(settings.vf_coef, dtype=np.float64), device).view(-1, 1)
+    ent = _column(settings.ent_coef, device)
+    with_entropy = bool(np.any(np.asarray(settings.ent_coef) != 0))
+    max_norm = torch.as_tensor(settings.max_grad_norm, dtype=torch.float32, device=device)
+    offsets = torch.arange(S, device=device)[:, None] * N
+    zero = torch.zeros((), device=device)
+    # SB3's logged figures, one per run and minibatch: pg loss, value loss, entropy loss,
+    # clip fraction, approx KL (written in place: a few small reductions a minibatch)
+    logs = torch.zeros(5, settings.n_epochs, len(batches), S, device=device)
+    A = model.A
+    for epoch in range(settings.n_epochs):
+        perm = torch.as_tensor(permutations[epoch], device=device)
+        rows = (perm + offsets).view(-1)
+        obs = data.obs.view(S * N, -1).index_select(0, rows).view(S, N, -1)
+        actions = torch.gather(data.actions, 1, perm)[..., None]
+        onehot = torch.zeros(S, N, A, device=device).scatter_(2, actions, 1.0)
+        old_log_prob = torch.gather(data.log_probs, 1, perm)[..., None]
+        returns = torch.gather(data.returns, 1, perm)
+        adv = torch.gather(data.advantages, 1, perm)
+        if settings.normalize_advantage:
+            adv = _normalized(adv, batches)
+        adv = adv[..., None]
+        for k, mb in enumerate(batches):
+            n = mb.stop - mb.start
+            x = obs[:, mb]
+            logits, values = model.forward(x)
+            log_softmax = torch.log_softmax(logits, -1)
+            probs = log_softmax.exp()
+            log_ratio = torch.gather(log_softmax, 2, actions[:, mb]) - old_log_prob[:, mb]
+            ratio = log_ratio.exp()
+            a = adv[:, mb]
+            clipped = torch.minimum(torch.maximum(ratio, lo), hi)
+            surrogate, surrogate_clipped = ratio * a, clipped * a
+            # the loss is −mean(min(surrogate, surrogate_clipped)); where the unclipped one is the
+            # minimum the gradient flows through the ratio (torch.min splits a tie in halves,
+            # which add up to the same), elsewhere the clipped term is constant
+            grad_log_prob = torch.where(surrogate <= surrogate_clipped, surrogate, zero)
+            grad_log_prob.mul_(-1.0 / n)
+            dlogits = (onehot[:, mb] - probs).mul_(grad_log_prob)
+            value_error = values - returns[:, mb]
+            dvalues = value_error * (vf2 / n)
+            neg_entropy = (probs * log_softmax).sum(-1, keepdim=True)
+            if with_entropy:
+                # d(−mean entropy)/dlogits = p·(log p + H)/n with H = −Σ p log p
+                dlogits += probs * (log_softmax - neg_entropy) * (ent / n)
+            model.backward(x, dlogits, dvalues)
+            model.clip_grad_norm(max_norm)
+            optimizer.step(settings.lr)
+            log = logs[:, epoch, k]
+            torch.mean(torch.minimum(surrogate, surrogate_clipped), (1, 2), out=log[0])
+            torch.mean(value_error * value_error, 1, out=log[1])
+            torch.mean(neg_entropy, (1, 2), out=log[2])
+            torch.mean((ratio != clipped).float(), (1, 2), out=log[3])
+            torch.mean((ratio - 1) - log_ratio, (1, 2), out=log[4])
+    host = logs.cpu().numpy().astype(np.float64)
+    last = host[:, -1, -1]  # SB3 logs the last minibatch's total loss
+    loss = (
+        -last[0] + np.asarray(settings.ent_coef) * last[2] + np.asarray(settings.vf_coef) * last[1]
+    )
+    stats = {
+        "train/loss": loss,
+        "train/entropy_loss": host[2].mean((0, 1)),
+        "train/policy_gradient_loss": -host[0].mean((0, 1)),
+        "train/value_loss": host[1].mean((0, 1)),
+        "train/approx_kl": host[4, -1].mean(0),
+        "train/clip_fraction": host[3].mean((0, 1)),
+        "train/clip_range": clip,
+    }
+    return UpdateStats(stats)
+
+
+@dataclass
+class A2CSettings:
+    """A2C's per-update settings ((S,) arrays where runs may differ)."""
+
+    lr: NDArray[np.float64]
+    ent_coef: NDArray[np.float64]
+    vf_coef: NDArray[np.float64]
+    max_grad_norm: NDArray[np.float64]
+    normalize_advantage: bool = False
+
+
+def a2c_update(
+    model: StackedActorCritic,
+    optimizer: StackedRMSprop | StackedAdam,
+    data: Rollout,
+    settings: A2CSettings,
+) -> UpdateStats:
+    """SB3's ``A2C.train()`` for every run: one gradient step on the whole rollout, policy loss
+    ``−mean(A·log π)``, ``vf_coef``·MSE value loss, ``ent_coef``·entropy, per-run gradient-norm
+    clipping (the mean over the rollout does not depend on its order, so no shuffle is drawn)."""
+    S, N = data.actions.shape
+    device = model.device
+    vf = _column(settings.vf_coef, device)
+    ent = _column(settings.ent_coef, device)
+    adv = data.advantages
+    if settings.normalize_advantage:
+        adv = (adv - adv.mean(1, keepdim=True)) / (adv.std(1, keepdim=True) + 1e-8)
+    logits, values = model.forward(data.obs)
+    log_softmax = torch.log_softmax(logits, -1)
+    probs = log_softmax.exp()
+    log_prob = torch.gather(log_softmax, 2, data.actions[..., None])
+    onehot = torch.zeros_like(probs).scatter_(2, data.actions[..., None], 1.0)
+    dlogits = (onehot - probs).mul_(adv[..., None] * (-1.0 / N))
+    value_error = values - data.returns
+    dvalues = value_error * (vf.view(-1, 1) * (2.0 / N))
+    neg_entropy = (probs * log_softmax).sum(-1, keepdim=True)
+    if np.any(settings.ent_coef != 0):
+        dlogits += probs * (log_softmax - neg_entropy) * (ent / N)
+    policy_loss = -(adv[..., None] * log_prob).mean((1, 2))
+    model.backward(data.obs, dlogits, dvalues)
+    model.clip_grad_norm(
+        torch.as_tensor(settings.max_grad_norm, dtype=torch.float32, device=device)
+    )
+    optimizer.step(settings.lr)
+    stats = {
+        "train/policy_loss": policy_loss,
+        "train/value_loss": (value_error * value_error).mean(1),
+        "train/entropy_loss": neg_entropy.mean((1, 2)),
+    }
+    return UpdateStats({k: v.cpu().numpy().astype(np.float64) for k, v in stats.items()})
+
+
+__all__ = [
+    "HIDDEN",
+    "A2CSettings",
+    "PPOSettings",
+    "Rollout",
+    "StackedActorCritic",
+    "StackedAdam",
+    "StackedRMSprop",
+    "a2c_update",
+    "flatten_steps",
+    "gae",
+    "ppo_update",
+    "with_ones",
+]
