@@ -132,6 +132,7 @@ def _config_from_args(args: argparse.Namespace):
         hyperparams=hyper,
         vec=args.vec,
         fast_torch=args.fast_torch,
+        trainer=args.trainer,
     )
 
 
@@ -281,6 +282,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_false",
         help="train with torch's default Adam loop and distribution argument checks (the same "
         "algorithm, ~25%% slower)",
+    )
+    p.add_argument(
+        "--trainer",
+        choices=["sb3", "batched"],
+        default="sb3",
+        help="sb3: SB3's learn() (the reference); batched: the same PPO/A2C on stacked networks, "
+        "the trainer sweeps use to train many runs per process",
     )
     p.add_argument("--force", action="store_true", help="redo a finished run")
     p.add_argument("--no-progress", action="store_true")

@@ -14,6 +14,11 @@ not finished yet into ``DIR/<experiment>/<run_name>``:
   is redoing.
 - A run that fails leaves ``error.txt`` (the traceback) in its directory; the others go on, the
   sweep ends with a summary and exit status 1, and the next invocation retries it.
+- ``trainer = "batched"`` runs (in the spec, or ``--trainer batched`` for all) are grouped into
+  batches of runs that can train together (:func:`crop_marl.batched.batch_key`), at most
+  ``--max-batch`` each and split so that every worker has one where there are enough runs; a
+  batch trains in one worker (:func:`crop_marl.batched.train_batch`), still one run directory per
+  run. A batch that dies is redone as a whole, without the runs it had finished.
 - ``--backend ray``: the same runs as Ray tasks of one CPU each, on a local Ray instance or the
   cluster at ``--address``. Each task trains in a temporary folder on its node and sends the run
   directory back, which the sweep moves into place in one rename — so the cluster needs no shared
@@ -54,6 +59,9 @@ if TYPE_CHECKING:  # the CLI imports this module for every command: keep torch o
     from .train import RunConfig
 
 BACKENDS = ("local", "ray")
+TRAINERS = ("sb3", "batched")  # crop_marl.train.TRAINERS, without importing torch for the CLI
+DEVICES = ("auto", "cpu", "cuda")  # crop_marl.batched.DEVICES, likewise
+AUTO_CUDA_RUNS = 16  # crop_marl.batched.AUTO_CUDA_RUNS, likewise
 ERROR_FILE = "error.txt"
 EXIT_FAILED = 1
 EXIT_ORPHANED = 70
@@ -202,13 +210,93 @@ def _local_worker(config: RunConfig, run_dir: str, lock_file: str) -> None:
         lock.release()
 
 
+def _batch_worker(
+    configs: list[RunConfig], run_dirs: list[str], lock_files: list[str], device: str
+) -> None:
+    """Body of a batch's worker process: lock what it can, train those runs together, and on
+    failure write error.txt into each of them that did not finish."""
+    _exit_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    locks = [RunLock(Path(f)) for f in lock_files]
+    mine = [i for i, lock in enumerate(locks) if lock.acquire()]  # the others: busy
+    if not mine:
+        sys.exit(EXIT_BUSY)
+    try:
+        from .batched import train_batch
+        from .train import is_finished
+
+        try:
+            train_batch([configs[i] for i in mine], [run_dirs[i] for i in mine], device=device)
+        except Exception:
+            text = traceback.format_exc()
+            for i in mine:
+                if not is_finished(run_dirs[i]):
+                    write_error(Path(run_dirs[i]), text)
+            sys.exit(EXIT_FAILED)
+    finally:
+        for i in mine:
+            locks[i].release()
+
+
+def _batch_outcome(
+    run: PlannedRun, out: Path, exitcode: int | None, seconds: float, started: float
+) -> Outcome:
+    """What became of one run of a batch's worker (which exits once for all of them)."""
+    from .train import is_finished
+
+    run_dir = run.run_dir(out)
+    error = run_dir / ERROR_FILE
+    if is_finished(run_dir):
+        summary = json.loads((run_dir / "summary.json").read_text())
+        return Outcome(run, "done", seconds, summary=summary)
+    if error.is_file() and error.stat().st_mtime >= started:
+        return Outcome(run, "failed", seconds, last_line(error.read_text()))
+    if exitcode in (0, EXIT_BUSY):  # the worker skipped it: its lock was taken
+        return Outcome(run, "busy", seconds, "another process holds this run's lock")
+    return _local_outcome(run, out, exitcode, seconds)
+
+
+def plan_jobs(
+    runs: list[PlannedRun], workers: int = 1, max_batch: int = 8
+) -> list[list[PlannedRun]]:
+    """The sweep's units of work: one job per SB3 run; batched runs grouped by
+    :func:`crop_marl.batched.batch_key` into near-equal batches of at most ``max_batch``, split
+    further (largest first) while there are fewer jobs than ``workers``. Jobs come in the order
+    of their first run."""
+    if max_batch < 1:
+        raise ValueError(f"max_batch must be >= 1, got {max_batch!r}")
+    singles: list[list[PlannedRun]] = []
+    groups: dict[Any, list[PlannedRun]] = {}
+    for run in runs:
+        if run.config.trainer == "batched":
+            from .batched import batch_key
+
+            groups.setdefault(batch_key(run.config), []).append(run)
+        else:
+            singles.append([run])
+    batches: list[list[PlannedRun]] = []
+    for members in groups.values():
+        count = -(-len(members) // max_batch)
+        batches += [members[i::count] for i in range(count)]  # sizes differ by at most one
+    while len(singles) + len(batches) < workers and batches and max(map(len, batches)) > 1:
+        largest = max(batches, key=len)
+        batches.remove(largest)
+        batches += [largest[::2], largest[1::2]]
+    order = {id(r): i for i, r in enumerate(runs)}
+    for batch in batches:
+        batch.sort(key=lambda r: order[id(r)])
+    return sorted(singles + batches, key=lambda job: order[id(job[0])])
+
+
 def _context(start: bool = False) -> Any:
     """The worker context; ``start`` launches the forkserver now (its imports overlap ours)."""
     if "forkserver" in multiprocessing.get_all_start_methods():
         ctx = multiprocessing.get_context("forkserver")
         # imported once in the server; every worker forked from it starts without the ~4 s import
         # torch._dynamo is imported by the first Adam step (~1.3 s a run) unless preloaded here
-        ctx.set_forkserver_preload(["crop_marl.sweep", "crop_marl.train", "torch._dynamo"])
+        ctx.set_forkserver_preload(
+            ["crop_marl.sweep", "crop_marl.train", "crop_marl.batched", "torch._dynamo"]
+        )
         if start:
             from multiprocessing import forkserver
 
@@ -238,33 +326,60 @@ def _local_outcome(run: PlannedRun, out: Path, exitcode: int | None, seconds: fl
 
 
 def run_local(
-    runs: list[PlannedRun], out: Path, workers: int, on_outcome: Callable[[Outcome | None], None]
+    runs: list[PlannedRun],
+    out: Path,
+    workers: int,
+    on_outcome: Callable[[Outcome | None], None],
+    jobs: list[list[PlannedRun]] | None = None,
+    device: str = "auto",
 ) -> None:
-    """Run ``runs`` in at most ``workers`` worker processes; report each as it ends."""
+    """Run ``runs`` in at most ``workers`` worker processes; report each as it ends.
+
+    ``jobs`` (from :func:`plan_jobs`) groups batched runs, each group trained by one worker on
+    ``device``; default: one job per run.
+    """
     ctx = _context()
-    pending = deque(runs)
-    running: dict[Any, tuple[Any, PlannedRun, float]] = {}
+    pending = deque(jobs if jobs is not None else [[r] for r in runs])
+    running: dict[Any, tuple[Any, list[PlannedRun], float, float]] = {}
     try:
         while pending or running:
             while pending and len(running) < workers:
-                run = pending.popleft()
-                proc = ctx.Process(
-                    target=_local_worker,
-                    args=(run.config, str(run.run_dir(out)), str(lock_path(out, run))),
-                    name=f"crop-marl {run.key}",
-                )
+                job = pending.popleft()
+                batched = job[0].config.trainer == "batched"
+                if batched:
+                    target, args = (
+                        _batch_worker,
+                        (
+                            [r.config for r in job],
+                            [str(r.run_dir(out)) for r in job],
+                            [str(lock_path(out, r)) for r in job],
+                            device,
+                        ),
+                    )
+                else:
+                    (run,) = job
+                    target = _local_worker
+                    args = (run.config, str(run.run_dir(out)), str(lock_path(out, run)))
+                name = f"crop-marl {job[0].key}" + (f" (+{len(job) - 1})" if len(job) > 1 else "")
+                proc = ctx.Process(target=target, args=args, name=name)
+                started = time.time()
                 proc.start()
-                running[proc.sentinel] = (proc, run, time.perf_counter())
+                running[proc.sentinel] = (proc, job, time.perf_counter(), started)
             ready = multiprocessing.connection.wait(list(running), timeout=POLL_SECONDS)
             for sentinel in ready:
-                proc, run, t0 = running.pop(sentinel)
+                proc, job, t0, started = running.pop(sentinel)
                 proc.join()
-                on_outcome(_local_outcome(run, out, proc.exitcode, time.perf_counter() - t0))
+                seconds = time.perf_counter() - t0
+                for run in job:
+                    if run.config.trainer == "batched":
+                        on_outcome(_batch_outcome(run, out, proc.exitcode, seconds, started))
+                    else:
+                        on_outcome(_local_outcome(run, out, proc.exitcode, seconds))
             on_outcome(None)  # a tick, for the ETA
     finally:
-        for proc, _, _ in running.values():  # only on an interrupt or an error of the sweep itself
+        for proc, _, _, _ in running.values():  # only on an interrupt or an error of the sweep
             proc.terminate()
-        for proc, _, _ in running.values():
+        for proc, _, _, _ in running.values():
             proc.join(10)
             if proc.is_alive():
                 proc.kill()
@@ -309,6 +424,31 @@ def _ray_train(config: RunConfig) -> dict[str, Any]:
     return {"error": error, "archive": archive}
 
 
+def _ray_train_batch(configs: list[RunConfig], device: str) -> list[dict[str, Any]]:
+    """A Ray task for a batch: train the runs together in a temporary folder on this node, return
+    each run directory packed (and the batch's traceback in each run it did not finish)."""
+    from .batched import train_batch
+    from .train import is_finished
+
+    tmp = Path(tempfile.mkdtemp(prefix="crop-marl-"))
+    run_dirs = [tmp / str(i) / c.run_name for i, c in enumerate(configs)]
+    error = None
+    try:
+        train_batch(configs, run_dirs, device=device)
+    except Exception:
+        error = traceback.format_exc()
+    try:
+        return [
+            {
+                "error": None if is_finished(d) else error,
+                "archive": _pack(d) if d.is_dir() else None,
+            }
+            for d in run_dirs
+        ]
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def install(archive: bytes | None, run_dir: Path, error: str | None = None) -> None:
     """Put a packed run directory at ``run_dir`` in one rename (with ``error.txt`` if it failed).
 
@@ -338,11 +478,14 @@ def run_ray(
     workers: int,
     address: str | None,
     on_outcome: Callable[[Outcome | None], None],
+    jobs: list[list[PlannedRun]] | None = None,
+    device: str = "auto",
 ) -> None:
     """Run ``runs`` as Ray tasks (one CPU each); report each as it ends.
 
     Connects to ``address`` when given (``"auto"``, ``"ray://host:10001"``...), else starts a
     local instance with ``workers`` CPUs; an instance this call started is shut down at the end.
+    ``jobs`` (from :func:`plan_jobs`): a batch of batched runs is one task, trained on ``device``.
     """
     ray = import_ray()
     started = False
@@ -354,44 +497,67 @@ def run_ray(
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
         started = True
     task = ray.remote(num_cpus=1, max_retries=0)(_ray_train)
-    in_flight: dict[Any, tuple[PlannedRun, RunLock, float]] = {}
+    batch_task = ray.remote(num_cpus=1, max_retries=0)(_ray_train_batch)
+    in_flight: dict[Any, tuple[list[PlannedRun], list[RunLock], float]] = {}
     try:
-        for run in runs:
-            lock = RunLock(lock_path(out, run))
-            if not lock.acquire():
-                on_outcome(Outcome(run, "busy", 0.0, "another process holds this run's lock"))
+        for job in jobs if jobs is not None else [[r] for r in runs]:
+            mine, locks = [], []
+            for run in job:
+                lock = RunLock(lock_path(out, run))
+                if lock.acquire():
+                    mine.append(run)
+                    locks.append(lock)
+                else:
+                    on_outcome(Outcome(run, "busy", 0.0, "another process holds this run's lock"))
+            if not mine:
                 continue
-            in_flight[task.remote(run.config)] = (run, lock, time.perf_counter())
+            if mine[0].config.trainer == "batched":
+                ref = batch_task.remote([r.config for r in mine], device)
+            else:
+                ref = task.remote(mine[0].config)
+            in_flight[ref] = (mine, locks, time.perf_counter())
         while in_flight:
             ready, _ = ray.wait(list(in_flight), num_returns=1, timeout=POLL_SECONDS)
             for ref in ready:
-                run, lock, t0 = in_flight.pop(ref)
+                job_runs, locks, t0 = in_flight.pop(ref)
                 try:
-                    on_outcome(_ray_outcome(ray, ref, run, out, time.perf_counter() - t0))
+                    for outcome in _ray_outcomes(ray, ref, job_runs, out, time.perf_counter() - t0):
+                        on_outcome(outcome)
                 finally:
-                    lock.release()
+                    for lock in locks:
+                        lock.release()
             on_outcome(None)
     finally:
-        for ref, (_, lock, _) in in_flight.items():
+        for ref, (_, locks, _) in in_flight.items():
             ray.cancel(ref, force=True)
-            lock.release()
+            for lock in locks:
+                lock.release()
         if started:
             ray.shutdown()
 
 
-def _ray_outcome(ray: Any, ref: Any, run: PlannedRun, out: Path, seconds: float) -> Outcome:
-    run_dir = run.run_dir(out)
+def _ray_outcomes(
+    ray: Any, ref: Any, runs: list[PlannedRun], out: Path, seconds: float
+) -> list[Outcome]:
     try:
-        result = ray.get(ref)
+        results = ray.get(ref)
     except Exception as err:  # the task's worker died, the node was lost, ...
         text = f"ray task failed: {type(err).__name__}: {err}"
-        write_error(run_dir, text)
-        return Outcome(run, "failed", seconds, last_line(text))
-    install(result["archive"], run_dir, result["error"])
-    if result["error"] is not None:
-        return Outcome(run, "failed", seconds, last_line(result["error"]))
-    summary = json.loads((run_dir / "summary.json").read_text())
-    return Outcome(run, "done", seconds, summary=summary)
+        for run in runs:
+            write_error(run.run_dir(out), text)
+        return [Outcome(run, "failed", seconds, last_line(text)) for run in runs]
+    if isinstance(results, dict):  # a single SB3 run
+        results = [results]
+    outcomes = []
+    for run, result in zip(runs, results, strict=True):
+        run_dir = run.run_dir(out)
+        install(result["archive"], run_dir, result["error"])
+        if result["error"] is not None:
+            outcomes.append(Outcome(run, "failed", seconds, last_line(result["error"])))
+        else:
+            summary = json.loads((run_dir / "summary.json").read_text())
+            outcomes.append(Outcome(run, "done", seconds, summary=summary))
+    return outcomes
 
 
 # -- the sweep ----------------------------------------------------------------------------------
@@ -422,7 +588,10 @@ def config_mismatch(run: PlannedRun, run_dir: Path) -> str | None:
         saved = json.loads((run_dir / "config.json").read_text())["config"]
     except (OSError, ValueError, KeyError):
         return "its config.json cannot be read"
+    from .train import RunConfig
+
     planned = json_roundtrip(run.config.to_json())
+    saved = {**json_roundtrip(RunConfig().to_json()), **saved}  # fields added since it was saved
     diffs = [
         f"{k} {saved.get(k)!r} (planned {v!r})" for k, v in planned.items() if saved.get(k) != v
     ]
@@ -440,12 +609,19 @@ def run_sweep(
     only: Sequence[str] | None = None,
     dry_run: bool = False,
     console: Any = None,
+    trainer: str | None = None,
+    device: str = "auto",
+    max_batch: int = 8,
 ) -> SweepResult:
     """Run every unfinished run of ``spec`` into ``out``; see the module docstring.
 
+    ``trainer`` (``"sb3"`` or ``"batched"``) overrides every run's; batched runs train on
+    ``device`` in batches of at most ``max_batch``.
+
     Raises:
         SpecError: a bad spec, ``seeds`` or ``steps_scale``.
-        ValueError: a bad backend or worker count.
+        ValueError: a bad backend, worker count, trainer, device or batch size, or a run that
+            the chosen trainer cannot train.
         BackendUnavailable: ``backend="ray"`` without ray installed.
         KeyboardInterrupt: after stopping the workers (finished runs stay finished).
     """
@@ -455,6 +631,10 @@ def run_sweep(
         raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     if workers is not None and workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers!r}")
+    if max_batch < 1:
+        raise ValueError(f"max_batch must be >= 1, got {max_batch!r}")
+    if device not in DEVICES:
+        raise ValueError(f"device must be one of {', '.join(DEVICES)}, got {device!r}")
     if backend == "ray" and not dry_run:
         import_ray()  # fail before any work
     elif backend == "local" and not dry_run:
@@ -467,6 +647,8 @@ def run_sweep(
     spec = spec if not isinstance(spec, (str, Path)) else load_spec(spec)
     out = Path(out)
     all_runs = spec.runs(seeds=seeds, steps_scale=steps_scale)
+    if trainer is not None:
+        override_trainer(all_runs, trainer)
     runs = select(all_runs, only)
     if not runs:
         raise ValueError(
@@ -481,28 +663,52 @@ def run_sweep(
         if diff:
             result.mismatched.append(f"{r.key}: {diff}")
     workers = workers or default_workers()
+    jobs = plan_jobs(todo, workers, max_batch)
+    batches = sum(1 for job in jobs if job[0].config.trainer == "batched")
     console.print(
         f"[bold]sweep {spec.name}[/] → {out}: {len(runs)} runs, {len(finished)} finished, "
         f"{len(todo)} to run on {backend} backend"
-        + (f" ({min(workers, len(todo))} workers)" if backend == "local" and todo else "")
+        + (f" ({min(workers, len(jobs))} workers)" if backend == "local" and todo else "")
+        + (f", batched runs in {batches} batch(es)" if batches else "")
     )
     if dry_run:
+        batched_jobs = [job for job in jobs if job[0].config.trainer == "batched"]
+        batch_of = {id(r): n for n, job in enumerate(batched_jobs) for r in job}
         for r in runs:
             state = (
                 "finished"
                 if r in finished
                 else ("unfinished" if r.run_dir(out).exists() else "new")
             )
-            console.print(f"  {r.key}  [{state}]  steps {r.config.steps:,}")
+            where = f"  batch {batch_of[id(r)] + 1}" if id(r) in batch_of else ""
+            console.print(f"  {r.key}  [{state}]  steps {r.config.steps:,}{where}")
         return result
     write_resolved_spec(
         out,
         spec.resolved(all_runs, seeds=seeds, steps_scale=steps_scale, only=list(only or [])),
     )
     if todo:
-        _execute(todo, out, workers, backend, address, result, console)
+        _execute(todo, out, workers, backend, address, result, console, jobs, device)
     print_result(result, console)
     return result
+
+
+def override_trainer(runs: list[PlannedRun], trainer: str) -> None:
+    """Set every run's trainer (``--trainer``), checking that it can train each run.
+
+    Raises:
+        ValueError: an unknown trainer, or a run it cannot train (naming the run).
+    """
+    from .train import TRAINERS
+
+    if trainer not in TRAINERS:
+        raise ValueError(f"trainer must be one of {', '.join(TRAINERS)}, got {trainer!r}")
+    for run in runs:
+        run.config.trainer = trainer
+        try:
+            run.config.validate()
+        except ValueError as err:
+            raise ValueError(f"--trainer {trainer}: {run.key}: {err}") from None
 
 
 def _execute(
@@ -513,6 +719,8 @@ def _execute(
     address: str | None,
     result: SweepResult,
     console: Any,
+    jobs: list[list[PlannedRun]] | None = None,
+    device: str = "auto",
 ) -> None:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -543,9 +751,9 @@ def _execute(
     with progress:
         try:
             if backend == "local":
-                run_local(todo, out, workers, on_outcome)
+                run_local(todo, out, workers, on_outcome, jobs, device)
             else:
-                run_ray(todo, out, workers, address, on_outcome)
+                run_ray(todo, out, workers, address, on_outcome, jobs, device)
         except KeyboardInterrupt:
             result.interrupted = True
     if result.interrupted:
@@ -616,6 +824,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             address=args.address,
             only=args.only,
             dry_run=args.dry_run,
+            trainer=args.trainer,
+            device=args.device,
+            max_batch=args.max_batch,
         )
     except BackendUnavailable as err:
         print(f"crop-marl sweep: error: {err}", file=sys.stderr)
@@ -669,7 +880,35 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument(
         "--dry-run", action="store_true", help="list the runs and their state, run nothing"
     )
+    p.add_argument(
+        "--trainer",
+        choices=TRAINERS,
+        default=None,
+        help="train every run with this trainer (default: each run's, 'sb3' unless the spec says "
+        "trainer = 'batched'); batched: many runs per worker process, the same PPO/A2C",
+    )
+    p.add_argument(
+        "--device",
+        choices=DEVICES,
+        default="auto",
+        help=f"where batched runs train (auto: CUDA for batches of {AUTO_CUDA_RUNS}+ runs when "
+        "there is a GPU, else the CPU)",
+    )
+    p.add_argument(
+        "--max-batch",
+        type=positive_int,
+        default=8,
+        help="at most this many batched runs in one worker (default 8)",
+    )
     p.set_defaults(func=cmd_sweep)
 
 
-__all__ = ["add_parser", "run_sweep", "SweepResult", "Outcome", "RunLock", "select"]
+__all__ = [
+    "add_parser",
+    "plan_jobs",
+    "run_sweep",
+    "SweepResult",
+    "Outcome",
+    "RunLock",
+    "select",
+]

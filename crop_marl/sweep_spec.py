@@ -23,6 +23,7 @@ A spec file (see ``examples/specs/``)::
     algo = "ppo"                    # optional; default "ppo"
     name = "radius-ppo"             # optional; default: the run's method label (radius-ppo)
     hyperparams = { n_steps = 256 } # optional SB3 keyword overrides
+    trainer = "batched"             # optional, any level: many runs per process (crop_marl.batched)
 
 Every run is a :class:`crop_marl.train.RunConfig`: its defaults, then ``[defaults]``, then the
 experiment's keys, then the method's (``hyperparams`` tables are merged key by key). Any RunConfig
@@ -41,7 +42,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from .train import ALGOS, RunConfig
+from .train import ALGOS, TRAINERS, RunConfig
 
 TOP_KEYS = frozenset({"name", "description", "seeds", "defaults", "experiment", "method"})
 SHARED_KEYS = frozenset(
@@ -273,6 +274,7 @@ _CHECKS: dict[str, tuple[Callable[[Any], bool], str]] = {
     ),
     "hyperparams": (lambda v: isinstance(v, dict), "a table of SB3 keyword arguments"),
     "algo": (lambda v: v in ALGOS, f"one of {', '.join(ALGOS)}"),
+    "trainer": (lambda v: v in TRAINERS, f"one of {', '.join(TRAINERS)}"),
     "env": (lambda v: isinstance(v, str) and bool(v), "a registered env name or a layout file"),
     "name": (_is_name, "a non-empty string without '/' that does not start with '.'"),
 }
