@@ -129,6 +129,8 @@ def _config_from_args(args: argparse.Namespace):
         eval_envs=args.eval_env,
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
+        eval_timing=args.eval_timing,
+        step_limit=args.step_limit,
         hyperparams=hyper,
         vec=args.vec,
         fast_torch=args.fast_torch,
@@ -260,7 +262,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-every", type=positive_int, default=8192)
     p.add_argument("--eval-episodes", type=positive_int, default=None)
     p.add_argument(
-        "--hyperparams", default=None, help="JSON overrides, e.g. '{\"learning_rate\": 1e-3}'"
+        "--eval-timing",
+        choices=["after_update", "before_update"],
+        default="after_update",
+        help="evaluate after each update (default) or, as the paper's code, at the end of a "
+        "rollout before its update",
+    )
+    p.add_argument(
+        "--step-limit",
+        choices=["truncate", "terminate"],
+        default="truncate",
+        help="the step limit truncates (default, bootstrapped) or terminates (the paper's code)",
+    )
+    p.add_argument(
+        "--hyperparams",
+        default=None,
+        help="JSON overrides, e.g. '{\"learning_rate\": 1e-3}'; learning_rate and ent_coef take "
+        'schedules: \'{"learning_rate": {"schedule": "linear", "start": 5e-4, "end": 0}}\'',
     )
     p.add_argument("--out", default="runs", help="folder for the run directory (default runs/)")
     p.add_argument(

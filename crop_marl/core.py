@@ -61,6 +61,9 @@ class GridCore:
             free cells of column 1, then 2, …; fewer take the first starts in reading order.
         max_steps: truncation limit; default the registry's.
         random_start: start every agent on a random free cell at each reset.
+        step_limit: what reaching ``max_steps`` is: ``"truncate"`` (default, Gymnasium's meaning)
+            or ``"terminate"`` (the paper's code: the limit ends the episode as a termination, so
+            trainers do not bootstrap there).
 
     Raises:
         ValueError: an unknown env, a bad option value (naming the option and what is allowed).
@@ -73,6 +76,7 @@ class GridCore:
         n_agents: int | None = None,
         max_steps: int | None = None,
         random_start: bool = False,
+        step_limit: str = "truncate",
     ):
         self.spec = env if isinstance(env, EnvSpec) else get_spec(str(env))
         self.layouts = self.spec.layouts
@@ -91,7 +95,8 @@ class GridCore:
         self.observation: ObservationType = make_observation(observation).for_env(self.features)
         self.full_space: Box = full_space(shape)
         self.observation_space: Box = self.observation.space(self.full_space)
-        self.world = GridWorld(self.n_agents, self.max_steps)
+        self.world = GridWorld(self.n_agents, self.max_steps, step_limit)
+        self.step_limit = step_limit
         self.layout = self.layouts[0]
         # One agent's full observation is its layout with the agent drawn in, so a deterministic
         # observation is a function of (layout, cell): computed once per cell and then copied.

@@ -97,15 +97,29 @@ def action(
     )
 
 
-@lru_cache(maxsize=1024)  # one entry per (shape, cell): ~100 KB each at 101x101
-def _nearest_first(shape: tuple[int, int], pos: Pos) -> tuple[NDArray[np.intp], NDArray[np.int8]]:
-    """Every cell ordered nearest first from ``pos`` (Euclidean, ties in reading order).
+TIE_RULES = ("reading", "reverse", "numpy")
+"""How Object orders cells at equal distance: reading order (row by row, the default), reverse
+reading order, or whatever numpy's default (unstable) ``argsort`` gives over reading order — what
+the paper's code does, which depends on numpy's sort implementation."""
+
+
+@lru_cache(maxsize=1024)  # one entry per (shape, cell, rule): ~100 KB each at 101x101
+def _nearest_first(
+    shape: tuple[int, int], pos: Pos, ties: str = "reading"
+) -> tuple[NDArray[np.intp], NDArray[np.int8]]:
+    """Every cell ordered nearest first from ``pos`` (Euclidean, ties by ``ties``).
 
     Returns:
         order: (rows·cols,) flat cell indices; offsets: (rows·cols, 2) their (row, col) − pos.
     """
     rows, cols = np.divmod(np.arange(shape[0] * shape[1]), shape[1])
-    order = np.argsort((rows - pos[0]) ** 2 + (cols - pos[1]) ** 2, kind="stable")
+    distance = (rows - pos[0]) ** 2 + (cols - pos[1]) ** 2
+    if ties == "reverse":
+        order = len(distance) - 1 - np.argsort(distance[::-1], kind="stable")
+    elif ties == "numpy":
+        order = np.argsort(distance)
+    else:
+        order = np.argsort(distance, kind="stable")
     offsets = np.stack([rows[order] - pos[0], cols[order] - pos[1]], axis=1).astype(OBS_DTYPE)
     order.setflags(write=False)
     offsets.setflags(write=False)
@@ -125,15 +139,16 @@ def object_offsets(
     objects: Sequence[int] = HOLEY_OBJECTS,
     eta: int = 1,
     pos: Pos | None = None,
+    ties: str = "reading",
 ) -> NDArray[np.int8]:
     """(len(objects)·η, 2) offsets ``cell − agent`` to the η nearest cells of each type.
 
     Types come in the order given, each with its η cells nearest first (Euclidean distance, ties
-    in reading order). With fewer than η cells of a type its nearest ones repeat; with none at
-    all its rows are (0, 0).
+    by ``ties``, one of :data:`TIE_RULES`). With fewer than η cells of a type its nearest ones
+    repeat; with none at all its rows are (0, 0).
     """
     pos = locate_agent(full_obs) if pos is None else pos
-    order, offsets = _nearest_first(full_obs.shape, pos)
+    order, offsets = _nearest_first(full_obs.shape, pos, ties)
     codes = full_obs.ravel()[order]
     needles = _needles(tuple(objects)) if eta == 1 and codes.dtype.itemsize == 1 else None
     if needles is not None:
@@ -293,10 +308,12 @@ class Object(ObservationType):
 
     eta: int = 1
     objects: tuple[int, ...] | None = None
+    ties: str = "reading"
     name: ClassVar[str] = "object"
     params: ClassVar[dict[str, str]] = {
         "eta": "int >= 1, default 1",
         "objects": "list of wall/field/goal/hole/other, default: all the env holds",
+        "ties": f"order of equally near cells, one of {'/'.join(TIE_RULES)}, default reading",
     }
 
     def __post_init__(self) -> None:
@@ -306,6 +323,8 @@ class Object(ObservationType):
             or self.eta < 1
         ):
             raise ValueError(f"eta must be an integer >= 1, got {self.eta!r}")
+        if self.ties not in TIE_RULES:
+            raise ValueError(f"ties must be one of {TIE_RULES}, got {self.ties!r}")
         if self.objects is not None:
             if isinstance(self.objects, str) or not self.objects:
                 raise ValueError(f"objects must be a non-empty list of types, got {self.objects!r}")
@@ -321,18 +340,19 @@ class Object(ObservationType):
     def for_env(self, features: frozenset[int]) -> Object:
         if self.objects is not None:
             return self
-        return Object(self.eta, tuple(sorted(features - {AGENT})))
+        return Object(self.eta, tuple(sorted(features - {AGENT})), self.ties)
 
     def space(self, full: Box, agent: Any = None) -> Box:
         shape = (len(self.types) * self.eta, 2)
         return Box(-OFFSET_BOUND, OFFSET_BOUND, shape=shape, dtype=OBS_DTYPE)
 
     def observe(self, full_obs, pos, rng):
-        return object_offsets(full_obs, self.types, self.eta, pos)
+        return object_offsets(full_obs, self.types, self.eta, pos, self.ties)
 
     def describe(self) -> str:
         names = "/".join(CODE_NAMES[c] for c in self.types)
-        return f"object(eta={self.eta},objects={names})"
+        ties = "" if self.ties == "reading" else f",ties={self.ties}"
+        return f"object(eta={self.eta},objects={names}{ties})"
 
 
 @dataclass(frozen=True)

@@ -5,9 +5,12 @@ State is a handful of arrays and small Python lists: the static grid of one layo
 Agents are indexed 0 … n−1; views map those to names.
 
 Rules (DESIGN.md): every acting agent gets −1 a step; entering a goal adds +50, a hole −50, and
-either ends that agent, which leaves the grid at once. Moves are simultaneous and no agent has
-priority: two agents moving into one cell both stay; a move into a cell whose agent stays is
-cancelled, and so is a swap; a move into a cell that its agent is leaving goes ahead.
+either ends that agent, which leaves the grid at once. The step limit ends the episode of everyone
+still on the grid: a truncation by default (Gymnasium's meaning: the value is bootstrapped), or a
+termination with ``step_limit="terminate"`` (the paper's code: no bootstrap). Moves are
+simultaneous and no agent has priority: two agents moving into one cell both stay; a move into a
+cell whose agent stays is cancelled, and so is a swap; a move into a cell that its agent is
+leaving goes ahead.
 """
 
 from __future__ import annotations
@@ -31,6 +34,12 @@ from .grid import (
 
 DELTAS = ((-1, 0), (0, 1), (1, 0), (0, -1))
 
+STEP_LIMITS = ("truncate", "terminate")
+"""What reaching ``max_steps`` is: a truncation (the default) or a termination (the paper's)."""
+
+STEP_LIMITS = ("truncate", "terminate")
+"""What reaching ``max_steps`` is: a truncation (the default) or a termination (the paper's)."""
+
 MOVED, REACHED_GOAL, FELL_IN_HOLE, BLOCKED_BY_AGENT, BUMPED_WALL = range(5)
 """What happened to an agent in one step (:attr:`GridWorld.events`)."""
 
@@ -48,9 +57,13 @@ class GridWorld:
         t: steps taken this episode.
     """
 
-    def __init__(self, n_agents: int, max_steps: int):
+    def __init__(self, n_agents: int, max_steps: int, step_limit: str = "truncate"):
+        if step_limit not in STEP_LIMITS:
+            raise ValueError(f"step_limit must be one of {STEP_LIMITS}, got {step_limit!r}")
         self.n_agents = n_agents
         self.max_steps = max_steps
+        self.step_limit = step_limit
+        self._terminate_at_limit = step_limit == "terminate"
         self.single = n_agents == 1
         self.self_code = AGENT if self.single else OTHER
         self.t = 0
@@ -80,10 +93,20 @@ class GridWorld:
 
         Returns:
             (rewards, terminated, truncated): rewards and terminations per agent (0 and False for
-            agents already gone), and whether the step limit cut the episode.
+            agents already gone), and whether the step limit cut the episode. With
+            ``step_limit="terminate"`` the limit instead terminates every agent still on the grid
+            and ``truncated`` stays False.
         """
         if self.single:
-            return self._step_one(actions[0])
+            rewards, terminated, truncated = self._step_one(actions[0])
+        else:
+            rewards, terminated, truncated = self._step_many(actions)
+        if truncated and self._terminate_at_limit:
+            return rewards, [t or a for t, a in zip(terminated, self.alive, strict=True)], False
+        return rewards, terminated, truncated
+
+    def _step_many(self, actions: Sequence[int]) -> tuple[list[float], list[bool], bool]:
+        """The several-agent step: collisions resolved, every living agent drawn as OTHER."""
         cols, cells = self._cols, self._cells
         alive = [i for i in range(self.n_agents) if self.alive[i]]
         pos = self.positions

@@ -3,10 +3,14 @@
 A maze of odd size n has walls everywhere except the carved "cells" at odd (row, col) and the
 passages between them; the agent starts at (n−2, 1) and the goal is at (1, n−2).
 
-Two generators:
+Three generators:
 
-- ``"dfs"`` — randomized depth-first search from the agent's cell, what the paper's code does. It
-  is biased: from that corner a 7×7 maze has only 14 possible outcomes.
+- ``"paper"`` — the paper's own generator, draw for draw: a randomized depth-first carve from the
+  agent's cell driven by numpy's legacy ``RandomState`` (candidate order and choice as the authors'
+  code has them), so a pool with seed 42 is the paper's MazesN pool, maze by maze, in order.
+- ``"dfs"`` — the same kind of depth-first search on a modern ``numpy.random.Generator`` (another
+  candidate order and draw, so other mazes). Both are biased: from that corner a 7×7 maze has only
+  14 possible outcomes.
 - ``"wilson"`` — Wilson's algorithm, a uniform draw over all spanning trees of the cell grid
   (192 for a 7×7 maze), for pools of *distinct* mazes.
 
@@ -22,7 +26,7 @@ from numpy.typing import NDArray
 
 from .grid import FIELD, GOAL, WALL, Layout
 
-GENERATORS = ("dfs", "wilson")
+GENERATORS = ("paper", "dfs", "wilson")
 
 
 def _check_size(size: int) -> None:
@@ -64,6 +68,40 @@ def dfs_maze(size: int, rng: np.random.Generator, name: str = "maze") -> Layout:
     return _finish(grid, name)
 
 
+# The paper's candidate order: left, right, up, down, two cells away (row, col).
+_PAPER_STEPS = ((0, -2), (0, 2), (-2, 0), (2, 0))
+
+
+def paper_maze(size: int, rng: np.random.RandomState, name: str = "maze") -> Layout:
+    """One maze exactly as the paper's generator draws it from a legacy ``RandomState``.
+
+    From the agent's cell, list the unvisited cells two steps away in the order left, right, up,
+    down (inside the border), pick one with ``rng.choice`` over their indices 0–3, carve the wall
+    between and continue from there; step back when none is left. ``rng`` advances exactly as in
+    the authors' code, so successive calls continue their stream.
+    """
+    _check_size(size)
+    grid = np.full((size, size), WALL, dtype=np.int8)
+    start = (size - 2, 1)
+    grid[start] = FIELD
+    stack = [start]
+    while stack:
+        r, c = stack[-1]
+        candidates = [
+            k
+            for k, (dr, dc) in enumerate(_PAPER_STEPS)
+            if 0 < r + dr < size - 1 and 0 < c + dc < size - 1 and grid[r + dr, c + dc] == WALL
+        ]
+        if not candidates:
+            stack.pop()
+            continue
+        dr, dc = _PAPER_STEPS[int(rng.choice(candidates))]
+        grid[r + dr // 2, c + dc // 2] = FIELD
+        grid[r + dr, c + dc] = FIELD
+        stack.append((r + dr, c + dc))
+    return _finish(grid, name)
+
+
 def wilson_maze(size: int, rng: np.random.Generator, name: str = "maze") -> Layout:
     """One maze drawn uniformly from all spanning trees of the cell grid (Wilson's algorithm)."""
     _check_size(size)
@@ -89,7 +127,7 @@ def wilson_maze(size: int, rng: np.random.Generator, name: str = "maze") -> Layo
     return _finish(grid, name)
 
 
-_MAKERS = {"dfs": dfs_maze, "wilson": wilson_maze}
+_MAKERS = {"paper": paper_maze, "dfs": dfs_maze, "wilson": wilson_maze}
 
 
 @lru_cache(maxsize=32)
@@ -106,8 +144,10 @@ def maze_pool(
     Args:
         size: odd side length, >= 5.
         count: number of draws kept.
-        seed: seeds the generator's own ``numpy.random.Generator``.
-        generator: ``"dfs"`` (the paper's) or ``"wilson"`` (uniform spanning trees).
+        seed: seeds the pool's own random stream: a legacy ``numpy.random.RandomState`` for
+            ``"paper"`` (the authors' seed is 42), a ``numpy.random.Generator`` otherwise.
+        generator: ``"paper"`` (the authors' draws), ``"dfs"`` or ``"wilson"`` (uniform spanning
+            trees).
         exclude: a maze never kept (the paper redraws the single reference maze of that size).
         distinct: redraw duplicates too, so the pool holds ``count`` different mazes.
 
@@ -121,7 +161,7 @@ def maze_pool(
     if not isinstance(count, int) or count < 1:
         raise ValueError(f"pool count must be a positive integer, got {count!r}")
     make = _MAKERS[generator]
-    rng = np.random.default_rng(seed)
+    rng = np.random.RandomState(seed) if generator == "paper" else np.random.default_rng(seed)
     pool: list[Layout] = []
     seen: set[Layout] = set()
     budget = 1000 * count  # bounded: a pool that cannot be filled fails instead of spinning

@@ -42,12 +42,13 @@ class GridEnv(gymnasium.Env):
         max_steps: int | None = None,
         random_start: bool = False,
         render_mode: str | None = None,
+        step_limit: str = "truncate",
     ):
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(
                 f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}"
             )
-        self.core = GridCore(env, observation, 1, max_steps, random_start)
+        self.core = GridCore(env, observation, 1, max_steps, random_start, step_limit)
         self.render_mode = render_mode
         self.observation_space = self.core.observation_space
         self.action_space = Discrete(4)

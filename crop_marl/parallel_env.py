@@ -20,6 +20,7 @@ obs, rewards, terminations, truncations, infos = env.step({a: 1 for a in env.age
 | `n_agents` | agents on the grid (extra ones start on column 1) | the layout's `A` count |
 | `max_steps` | truncation limit | 100 (200 for 15×15 mazes) |
 | `random_start` | every agent starts on a random free cell at each reset | `False` |
+| `step_limit` | `"truncate"`, or `"terminate"` as the paper's code | `"truncate"` |
 | `render_mode` | `"ansi"` or `"rgb_array"` | `None` |
 
 ## Observation
@@ -36,8 +37,10 @@ each CROP has its own space (see `crop_marl.crop`).
 ## Rewards and termination
 
 −1 every step; +50 on entering a goal and −50 on entering a hole, each ending that agent, which
-leaves the grid. Everyone still on the grid is truncated after `max_steps`. Collisions: agents
-moving into one cell all stay; moving into a staying agent, or swapping, is cancelled.
+leaves the grid. Everyone still on the grid is truncated after `max_steps` (terminated instead
+with `step_limit="terminate"`, as the paper's code does, so a trainer does not bootstrap).
+Collisions: agents moving into one cell all stay; moving into a staying agent, or swapping, is
+cancelled.
 Infos per agent: `is_success`, `fell_in_hole`, `TimeLimit.truncated` (and `blocked` with several
 agents). Reset options: `layout_index` (a pool's map) and `starts` (start cells).
 
@@ -91,13 +94,16 @@ class GridParallelEnv(ParallelEnv, EzPickle):
         max_steps: int | None = None,
         random_start: bool = False,
         render_mode: str | None = None,
+        step_limit: str = "truncate",
     ):
-        EzPickle.__init__(self, env, observation, n_agents, max_steps, random_start, render_mode)
+        EzPickle.__init__(
+            self, env, observation, n_agents, max_steps, random_start, render_mode, step_limit
+        )
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(
                 f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}"
             )
-        self.core = core = GridCore(env, observation, n_agents, max_steps, random_start)
+        self.core = core = GridCore(env, observation, n_agents, max_steps, random_start, step_limit)
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "name": env_id_name(core.spec.name)}
         self.possible_agents = [f"agent_{i}" for i in range(core.n_agents)]
@@ -177,7 +183,8 @@ class GridParallelEnv(ParallelEnv, EzPickle):
 def parallel_env(env: str | EnvSpec = "HoleyGrid", **options: Any) -> GridParallelEnv:
     """The Parallel environment ``env`` (a registered name or a layout file path).
 
-    Options: ``observation``, ``n_agents``, ``max_steps``, ``random_start``, ``render_mode``.
+    Options: ``observation``, ``n_agents``, ``max_steps``, ``random_start``, ``render_mode``,
+    ``step_limit``.
     """
     return GridParallelEnv(env, **options)
 

@@ -41,7 +41,8 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from .train import ALGOS, RunConfig
+from .engine import STEP_LIMITS
+from .train import ALGOS, EVAL_TIMINGS, RunConfig
 
 TOP_KEYS = frozenset({"name", "description", "seeds", "defaults", "experiment", "method"})
 SHARED_KEYS = frozenset(
@@ -273,6 +274,8 @@ _CHECKS: dict[str, tuple[Callable[[Any], bool], str]] = {
     ),
     "hyperparams": (lambda v: isinstance(v, dict), "a table of SB3 keyword arguments"),
     "algo": (lambda v: v in ALGOS, f"one of {', '.join(ALGOS)}"),
+    "step_limit": (lambda v: v in STEP_LIMITS, f"one of {', '.join(STEP_LIMITS)}"),
+    "eval_timing": (lambda v: v in EVAL_TIMINGS, f"one of {', '.join(EVAL_TIMINGS)}"),
     "env": (lambda v: isinstance(v, str) and bool(v), "a registered env name or a layout file"),
     "name": (_is_name, "a non-empty string without '/' that does not start with '.'"),
 }

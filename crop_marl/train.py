@@ -32,16 +32,22 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
+from . import schedules
 from .augment import Rad
 from .crop import Composed, ObservationType, make_observation
+from .engine import STEP_LIMITS
 from .evaluate import EvalResult, run_episodes, sb3_policy
 from .parallel_env import GridParallelEnv
 from .registry import get_spec
 from .vec import BACKENDS, make_vec_env
 
 ALGOS = ("ppo", "a2c")
+EVAL_TIMINGS = ("after_update", "before_update")
+"""When the protocol evaluates: after an update (each row scores the model that exists at its step
+count) or, as the paper's code does, at the end of a rollout before its update (the same models,
+each labelled one rollout later; an early stop then skips that update)."""
 EVAL_SEED = 1_000_003
 """Evaluation episodes of a run with seed s reset with seeds EVAL_SEED·(s+1) + e."""
 
@@ -103,11 +109,16 @@ class RunConfig:
         stop: stop once the Validation Return reaches this (None: train the whole budget).
         n_envs: env copies (the paper: 4).
         n_agents, random_start, max_steps: env options of the training env.
+        step_limit: ``"truncate"`` (Gymnasium's meaning, bootstrapped) or ``"terminate"`` (the
+            paper's code: the step limit ends an episode as a termination, not bootstrapped);
+            applies to the training and the evaluation envs.
         eval_envs: evaluating envs; None takes the registry's ``evaluate_on``.
         eval_every: steps between evaluations (the paper: 8192).
         eval_episodes, eval_deterministic: override every env's protocol when set.
+        eval_timing: ``"after_update"`` or ``"before_update"`` (the paper's), see EVAL_TIMINGS.
         rad_eval_augment: evaluate RAD runs on augmented observations (the paper's code does).
-        hyperparams: keyword overrides for the SB3 algorithm.
+        hyperparams: keyword overrides for the SB3 algorithm; ``learning_rate`` and ``ent_coef``
+            may be schedules (:mod:`crop_marl.schedules`).
         threads: torch threads (1 is fastest for these small networks).
         vec: vector-env backend, ``"supersuit"`` (the reference stack) or ``"native"`` (same
             results, faster); see :func:`crop_marl.vec.make_vec_env`.
@@ -126,10 +137,12 @@ class RunConfig:
     n_agents: int | None = None
     random_start: bool = False
     max_steps: int | None = None
+    step_limit: str = "truncate"
     eval_envs: list[Any] | None = None
     eval_every: int = 8192
     eval_episodes: int | None = None
     eval_deterministic: bool | None = None
+    eval_timing: str = "after_update"
     rad_eval_augment: bool = True
     hyperparams: dict[str, Any] = field(default_factory=dict)
     threads: int = 1
@@ -148,6 +161,10 @@ class RunConfig:
             raise ValueError(f"fast_torch must be true or false, got {self.fast_torch!r}")
         if self.vec not in BACKENDS:
             raise ValueError(f"vec must be one of {BACKENDS}, got {self.vec!r}")
+        if self.step_limit not in STEP_LIMITS:
+            raise ValueError(f"step_limit must be one of {STEP_LIMITS}, got {self.step_limit!r}")
+        if self.eval_timing not in EVAL_TIMINGS:
+            raise ValueError(f"eval_timing must be one of {EVAL_TIMINGS}, got {self.eval_timing!r}")
         if not isinstance(self.hyperparams, dict):
             raise ValueError(f"hyperparams must be a mapping, got {self.hyperparams!r}")
         accepted = _algo_parameters(self.algo)
@@ -157,6 +174,9 @@ class RunConfig:
                 f"hyperparams {unknown} are not {self.algo.upper()} arguments; "
                 f"known: {', '.join(sorted(accepted))}"
             )
+        for name, value in self.hyperparams.items():
+            if schedules.is_schedule(value):
+                schedules.parse_schedule(name, value)
         if self.eval_episodes is not None and self.eval_episodes < 1:
             raise ValueError(f"eval_episodes must be >= 1, got {self.eval_episodes!r}")
         make_observation(self.observation)
@@ -186,6 +206,7 @@ class RunConfig:
             "n_agents": self.n_agents,
             "max_steps": self.max_steps,
             "random_start": self.random_start,
+            "step_limit": self.step_limit,
         }
 
     def eval_observation(self) -> Any:
@@ -415,33 +436,51 @@ class ProtocolEval(BaseCallback):
         self._csv.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
         self._file.flush()
 
-    # SB3 calls on_rollout_start after each update, so evaluating there scores the model that
-    # exists at that step count; evaluating inside _on_step would score it one update early.
+    # after_update: SB3 calls on_rollout_start after each update, so evaluating there scores the
+    # model that exists at that step count. before_update (the paper's code): _on_step sees the
+    # step count reach the next evaluation while the rollout's update is still to come, so it
+    # scores the same model one rollout later, and a False from it skips that update.
     def _on_training_start(self) -> None:
         self.start_time = time.perf_counter()
         self.evaluate_all()
         self._fresh = True
         self._stop = False
         self.next_eval = self.config.eval_every
+        self._before_update = self.config.eval_timing == "before_update"
 
-    def _on_rollout_start(self) -> None:
+    def _due(self) -> bool:
         if self.num_timesteps < self.next_eval:
-            return
+            return False
         while self.next_eval <= self.num_timesteps:
             self.next_eval += self.config.eval_every
+        return True
+
+    def _evaluate_and_check_stop(self) -> None:
         row = self.evaluate_all()
         self._fresh = True
         if self.config.stop is not None and row["validation/return"] >= self.config.stop:
             self.stopped_early = self._stop = True
 
+    def _on_rollout_start(self) -> None:
+        if not self._before_update and self._due():
+            self._evaluate_and_check_stop()
+
     def _on_step(self) -> bool:
+        if self._before_update and self._due():
+            self._evaluate_and_check_stop()
         return not self._stop  # False ends learn() before the next update
 
     def _on_rollout_end(self) -> None:
         self._fresh = False  # an update follows
 
     def _on_training_end(self) -> None:
-        if not self._fresh:
+        # The end of training: score the final model, unless that row exists. Before-update
+        # timing scores the model before the last update at the final step count and, as the
+        # paper's code, leaves it at that (the saved model then has that one update more).
+        if self._before_update:
+            if self.rows[-1]["steps"] < self.num_timesteps:
+                self.evaluate_all()
+        elif not self._fresh:
             self.evaluate_all()
         if self._csv is not None:
             self._file.close()
@@ -495,12 +534,18 @@ def train(
     torch.set_num_threads(config.threads)
     venv = make_vec_env(config.env_options(), config.n_envs, config.seed, backend=config.vec)
     algo = {"ppo": PPO, "a2c": A2C}[config.algo]
-    model = algo("MlpPolicy", venv, seed=config.seed, device="cpu", verbose=0, **config.hyperparams)
+    kwargs, per_update = schedules.resolve(config.hyperparams, config.steps)
+    model = algo("MlpPolicy", venv, seed=config.seed, device="cpu", verbose=0, **kwargs)
     model.set_logger(configure(str(run_dir / "tb"), ["tensorboard"]))
     callback = ProtocolEval(config, run_dir, model.observation_space)
+    callbacks = [schedules.ScheduleCallback(per_update, config.steps)] if per_update else []
     with fast_torch_learning(model, config.fast_torch):
         t0 = time.perf_counter()
-        model.learn(total_timesteps=config.steps, callback=callback, progress_bar=progress_bar)
+        model.learn(
+            total_timesteps=config.steps,
+            callback=CallbackList([*callbacks, callback]),
+            progress_bar=progress_bar,
+        )
         wall = time.perf_counter() - t0
     tmp_model = run_dir / ".model.tmp.zip"
     model.save(tmp_model)

@@ -252,3 +252,25 @@ def test_per_agent_full_observations_self_2_others_5(n):
         for cell in starts:
             mask[cell] = False
         np.testing.assert_array_equal(full[mask], grid[mask])
+
+
+def test_step_limit_terminate_ends_every_agent_on_the_grid_as_a_termination():
+    layout = parse_layout("#####\n#A G#\n#####")
+    world = GridWorld(1, max_steps=2, step_limit="terminate")
+    world.reset(layout, layout.starts)
+    assert world.step([UP]) == ([-1.0], [False], False)
+    assert world.step([UP]) == ([-1.0], [True], False)  # the limit: terminated, not truncated
+    # several agents: the one that reached the goal earlier stays as it was, the others end
+    room = parse_layout(ROOM).with_starts([[1, 1], [2, 3]])
+    world = GridWorld(2, max_steps=1, step_limit="terminate")
+    world.reset(room, room.starts)
+    rewards, terms, trunc = world.step([UP, UP])
+    assert terms == [True, True] and trunc is False
+    truncating = GridWorld(2, max_steps=1)
+    truncating.reset(room, room.starts)
+    assert truncating.step([UP, UP])[1:] == ([False, False], True)
+
+
+def test_step_limit_must_be_known():
+    with pytest.raises(ValueError, match="step_limit must be one of"):
+        GridWorld(1, max_steps=2, step_limit="stop")

@@ -350,7 +350,8 @@ def test_pickle_round_trip_of_a_parallel_env():
     env = crop_marl.parallel_env("Mazes7", observation="rad", random_start=True)
     env.reset(seed=3)
     for _ in range(5):
-        env.step({a: RIGHT for a in env.agents})
+        env.step({a: UP for a in env.agents})  # mid-episode: no maze cell is 5 moves up from a goal
+    assert env.agents
     mid = pickle.loads(pickle.dumps(env))
     fresh = pickle.loads(
         pickle.dumps(crop_marl.parallel_env("Mazes7", observation="rad", random_start=True))

@@ -8,8 +8,8 @@ from collections import deque
 import numpy as np
 import pytest
 
-from crop_marl.generate import dfs_maze, maze_pool, wilson_maze
-from crop_marl.grid import FIELD, GOAL, WALL, shortest_path
+from crop_marl.generate import dfs_maze, maze_pool, paper_maze, wilson_maze
+from crop_marl.grid import FIELD, GOAL, WALL, optimal_return, parse_layout, shortest_path
 from crop_marl.registry import get_spec
 
 POOLS = {7: "Mazes7", 9: "Mazes9", 11: "Mazes11", 13: "Mazes13", 15: "Mazes15"}
@@ -103,9 +103,9 @@ def test_pool_is_deterministic_for_a_seed():
     assert a == b
     c = maze_pool.__wrapped__(9, 100, 1, "dfs")
     assert a != c
-    # the registered pool is exactly seed 0 of the DFS generator with Maze9 redrawn
+    # the registered pool is exactly the paper's: seed 42 of its generator with Maze9 redrawn
     assert get_spec("Mazes9").layouts == maze_pool.__wrapped__(
-        9, 100, 0, "dfs", get_spec("Maze9").layouts[0]
+        9, 100, 42, "paper", get_spec("Maze9").layouts[0]
     )
 
 
@@ -148,3 +148,60 @@ def test_bad_pool_arguments():
         maze_pool(7, generator="kruskal")
     with pytest.raises(ValueError, match=r"positive integer, got 0"):
         maze_pool(7, count=0)
+
+
+# The first and the last (100th) maze of the authors' Mazes11 pool, as their code draws it.
+PAPER_MAZES11_FIRST = """\
+###########
+#        G#
+# ####### #
+#       # #
+######### #
+#         #
+# ####### #
+#   # #   #
+### # # ###
+#A  #     #
+###########"""
+PAPER_MAZES11_LAST = """\
+###########
+#        G#
+######### #
+#     #   #
+# ### # ###
+# # # #   #
+# # # # # #
+# #   # # #
+# # ##### #
+#A#       #
+###########"""
+
+
+def test_paper_pools_equal_the_authors_layout_by_layout():
+    mazes7, mazes11 = get_spec("Mazes7").layouts, get_spec("Mazes11").layouts
+    assert len(mazes7) == len(mazes11) == 100
+    # Mazes7: 13 distinct layouts, mean optimal return 39.36, lowest 34
+    returns7 = [optimal_return(m) for m in mazes7]
+    assert len(set(mazes7)) == 13
+    assert sum(returns7) / 100 == pytest.approx(39.36) and min(returns7) == 34
+    # Mazes11: 100 distinct, mean 24.24, lowest 6; first and last as the authors' pool has them
+    returns11 = [optimal_return(m) for m in mazes11]
+    assert len(set(mazes11)) == 100
+    assert sum(returns11) / 100 == pytest.approx(24.24) and min(returns11) == 6
+    for layout, text in ((mazes11[0], PAPER_MAZES11_FIRST), (mazes11[-1], PAPER_MAZES11_LAST)):
+        expected = parse_layout(text, "authors")
+        np.testing.assert_array_equal(layout.grid, expected.grid)
+        np.testing.assert_array_equal(layout.starts, expected.starts)
+
+
+def test_paper_generator_continues_one_legacy_stream():
+    # a pool is successive draws from one RandomState(seed), the single maze redrawn in-stream
+    rng = np.random.RandomState(42)
+    maze11 = get_spec("Maze11").layouts[0]
+    draws = []
+    while len(draws) < 5:
+        maze = paper_maze(11, rng)
+        if maze != maze11:
+            draws.append(maze)
+    assert tuple(draws) == get_spec("Mazes11").layouts[:5]
+    _check_perfect_maze(draws[0], 11)
