@@ -27,9 +27,11 @@ from typing import Any
 import numpy as np
 
 from .claims import ALL_METHODS, ClaimResult, check_all
+from .reference import Comparison, authors_curves, compare_final
 from .results import (
     VALIDATION,
     RunData,
+    clopper_pearson,
     group,
     held_curves,
     load_run,
@@ -57,6 +59,11 @@ CURVE_CAPTION = (
     "or before it; "
     "runs that stopped early (or evaluated at other steps) hold their last value up to the "
     "experiment's last evaluation step ({last:,}), so the means stay defined."
+)
+AUTHORS_CAPTION = (
+    " Grey: the paper authors' published mean curves (digitized from their plots, ±0.5), solid "
+    "for training and dashed for evaluation as ours; a dot in the method's colour marks where "
+    "each of their lines ends."
 )
 
 
@@ -142,6 +149,7 @@ def plot_curves(experiment: str, methods: dict[str, list[RunData]], path: Path) 
             )
             if len(curves) > 1:
                 ax.fill_between(grid, mean - half, mean + half, color=colours[m], alpha=0.18, lw=0)
+        _draw_authors(ax, authors_curves(env, panel), names, colours, panel == VALIDATION)
         threshold = runs[0].threshold if panel == VALIDATION else env_threshold(panel)
         if math.isfinite(threshold):
             ax.axhline(threshold, color="k", ls=":", lw=1)
@@ -164,6 +172,26 @@ def plot_curves(experiment: str, methods: dict[str, list[RunData]], path: Path) 
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def _draw_authors(
+    ax: Any, curves: dict[str, Any], names: Sequence[str], colours: dict[str, str], solid: bool
+) -> None:
+    """The authors' curves of the panel's methods as grey lines, their ends as coloured dots."""
+    drawn = False
+    for m in names:
+        curve = curves.get(m)
+        if curve is None:
+            continue
+        style = {"color": "0.5", "lw": 1.0, "alpha": 0.85, "ls": "-" if solid else "--"}
+        name = None if drawn else "authors' published means (grey)"
+        ax.plot(curve.steps, curve.returns, label=name, **style)
+        ax.plot(curve.steps[-1], curve.final, "o", ms=4.5, color=colours[m], mec="0.35", mew=0.8)
+        low, high = ax.get_ylim()
+        ax.set_ylim(
+            min(low, float(curve.returns.min()) - 5), max(high, float(curve.returns.max()) + 5)
+        )
+        drawn = True
 
 
 def heatmap_panels(
@@ -283,6 +311,92 @@ def experiment_table(
     return rows
 
 
+def success_table(methods: dict[str, list[RunData]]) -> list[str]:
+    """Markdown rows: per method and panel, the seeds whose final evaluation reached the goal, with
+    the exact (Clopper–Pearson) 95% interval of that share."""
+    panels = [VALIDATION, *eval_labels(methods)]
+    rows = [
+        "| Method | " + " | ".join(panels) + " |",
+        "|---|" + "---|" * len(panels),
+    ]
+    for m in order_methods(list(methods)):
+        cells = []
+        for panel in panels:
+            values = [r.final(f"{panel}/success") for r in methods[m] if r.has(f"{panel}/success")]
+            values = [v for v in values if not math.isnan(v)]
+            if not values:
+                cells.append("—")
+                continue
+            k, n = sum(v >= 0.5 for v in values), len(values)
+            low, high = clopper_pearson(k, n)
+            cells.append(f"{k}/{n} [{low:.2f}, {high:.2f}]")
+        rows.append(f"| {label(m)} | " + " | ".join(cells) + " |")
+    return rows
+
+
+SUCCESS_INTRO = (
+    "Seeds whose final evaluation reached the goal (holey grids: their one greedy episode; mazes: "
+    "at least half of the 100 sampled episodes), with the exact Clopper–Pearson 95% interval of "
+    "the share of seeds that do."
+)
+
+
+def authors_table(
+    env: str, methods: dict[str, list[RunData]]
+) -> tuple[list[str], list[Comparison]]:
+    """Markdown rows comparing the authors' final values with ours, and the comparisons; empty
+    when the authors published no curve of this experiment."""
+    comparisons: list[Comparison] = []
+    for panel in [VALIDATION, *eval_labels(methods)]:
+        key = ret(panel)
+        finals = {m: [r.final(key) for r in rs if r.has(key)] for m, rs in methods.items()}
+        found = compare_final(env, panel, finals)
+        rank = {m: i for i, m in enumerate(order_methods([c.method for c in found]))}
+        comparisons += sorted(found, key=lambda c: rank[c.method])
+    if not comparisons:
+        return [], []
+    rows = [
+        "| Panel | Method | Authors' final | Ours: mean ± 95% CI (seeds) | Inside |",
+        "|---|---|---|---|---|",
+    ]
+    for c in comparisons:
+        panel = f"Validation on {env}" if c.panel == VALIDATION else f"Evaluation on {c.panel}"
+        ours = f"{c.mean:.1f} ± {c.half:.1f} ({c.n})" if math.isfinite(c.half) else f"{c.mean:.1f}"
+        rows.append(
+            f"| {panel} | {label(c.method)} | {c.authors:.1f} | {ours} | "
+            + ("yes" if c.inside else "**no**")
+            + " |"
+        )
+    return rows, comparisons
+
+
+def authors_summary(comparisons: list[Comparison]) -> list[str]:
+    """How many of the authors' final values fall inside our intervals, and which do not."""
+    if not comparisons:
+        return []
+    inside = [c for c in comparisons if c.inside]
+    mazes = [c for c in comparisons if c.env != "HoleyGrid"]
+    lines = [
+        "## Against the authors' published curves",
+        "",
+        f"**{len(inside)} of {len(comparisons)}** final values of the authors' published curves "
+        "fall inside our 95% t-intervals over seeds"
+        + (
+            f" ({sum(c.inside for c in mazes)} of {len(mazes)} on the maze panels)."
+            if mazes and len(mazes) != len(comparisons)
+            else "."
+        ),
+        "Outside (authors' value → ours):",
+        "",
+    ]
+    lines += [
+        f"- {c.env}, {c.panel}, {label(c.method)}: {c.authors:.1f} → {c.mean:.1f} ± {c.half:.1f}"
+        for c in comparisons
+        if not c.inside
+    ] or ["- none"]
+    return [*lines, ""]
+
+
 CLAIMS_INTRO = (
     "Each claim is checked on the finished runs by the rule in *Checked as* (thresholds are "
     "named constants in `crop_marl/claims.py`). *Final* is the mean over seeds of each run's "
@@ -309,18 +423,33 @@ def not_evaluable(methods: dict[str, list[RunData]]) -> list[str]:
     return [*lines, ""] if lines else []
 
 
-def claims_table(results: list[ClaimResult]) -> list[str]:
-    rows = [
-        "| Claim | The paper | Checked as | Paper's numbers | Measured | Verdict |",
-        "|---|---|---|---|---|---|",
-    ]
+def _measured(c: ClaimResult) -> str:
+    measured = c.measured
+    if c.status != "not run" and c.experiment:
+        measured = f"{c.experiment}: {measured}"
+    return measured + "".join(f"; *{n}*" for n in c.notes)
+
+
+def _verdict(c: ClaimResult) -> str:
+    return {"held": "**held**", "not held": "**not held**"}.get(c.status, c.status)
+
+
+def claims_table(
+    results: list[ClaimResult], others: Sequence[tuple[str, list[ClaimResult]]] = ()
+) -> list[str]:
+    """The claims with their measurements and verdicts; ``others`` adds a measured and a verdict
+    column for each other run set (e.g. another protocol), side by side."""
+    head = ["Claim", "The paper", "Checked as", "Paper's numbers", "Measured", "Verdict"]
+    for name, _ in others:
+        head += [f"Measured ({name})", f"Verdict ({name})"]
+    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    by_id = [{c.id: c for c in results_} for _, results_ in others]
     for c in results:
-        verdict = {"held": "**held**", "not held": "**not held**"}.get(c.status, c.status)
-        measured = c.measured
-        if c.status != "not run" and c.experiment:
-            measured = f"{c.experiment}: {measured}"
-        measured += "".join(f"; *{n}*" for n in c.notes)
-        cells = [f"**{c.id}** {c.setting}", c.paper, c.rule, c.paper_numbers, measured, verdict]
+        cells = [f"**{c.id}** {c.setting}", c.paper, c.rule, c.paper_numbers]
+        cells += [_measured(c), _verdict(c)]
+        for table in by_id:
+            other = table.get(c.id)
+            cells += [_measured(other), _verdict(other)] if other else ["—", "not run"]
         rows.append("| " + " | ".join(cells) + " |")
     return rows
 
@@ -373,8 +502,25 @@ def methods_section(runs: list[RunData]) -> list[str]:
     return lines
 
 
-def rliable_section(grouped: dict[str, dict[str, list[RunData]]]) -> list[str]:
-    """IQM of final returns with 95% stratified-bootstrap CIs per method, when rliable is there."""
+def _final_scores(methods: dict[str, list[RunData]], panel: str) -> dict[str, Any]:
+    """method → (seeds, 1) final returns on ``panel``: rliable's score layout (runs × tasks)."""
+    scores = {
+        m: np.array([[r.final(ret(panel))] for r in methods[m] if r.has(ret(panel))])
+        for m in order_methods(list(methods))
+    }
+    return {m: s for m, s in scores.items() if len(s)}
+
+
+IMPROVEMENT_BASELINE = "full-ppo"
+"""Probability of improvement is reported for each method over this one (the paper's FO-PPO)."""
+
+
+def rliable_section(
+    grouped: dict[str, dict[str, list[RunData]]], out: Path | None = None
+) -> list[str]:
+    """IQM of final returns and the probability of improving on FO-PPO, each with 95%
+    stratified-bootstrap CIs, per experiment and panel, when rliable is installed; with ``out``,
+    also one figure of each per experiment (``iqm_<exp>.png``, ``improvement_<exp>.png``)."""
     try:
         from rliable import library as rly
         from rliable import metrics
@@ -383,30 +529,90 @@ def rliable_section(grouped: dict[str, dict[str, list[RunData]]]) -> list[str]:
             "*rliable is not installed: aggregate IQM statistics left out (`pip install rliable`).*"
         ]
     lines = [
-        "IQM of final returns over seeds, 95% stratified-bootstrap CIs (rliable, 2,000 reps).",
+        "IQM of final returns over seeds, and the probability that a method's final return beats "
+        "FO-PPO's (P(X > FO-PPO), over pairs of seeds), each with a 95% stratified-bootstrap CI "
+        "(rliable, 2,000 reps).",
         "",
     ]
     try:
         for experiment, methods in grouped.items():
+            iqm: dict[str, tuple[Any, Any]] = {}
+            improvement: dict[str, tuple[Any, Any]] = {}
             for panel in [VALIDATION, *eval_labels(methods)]:
-                scores = {
-                    m: np.array([[r.final(ret(panel))] for r in methods[m] if r.has(ret(panel))])
-                    for m in order_methods(list(methods))
-                }
-                scores = {m: s for m, s in scores.items() if len(s)}
+                scores = _final_scores(methods, panel)
                 if not scores:
                     continue
                 points, cis = rly.get_interval_estimates(
                     scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=2000
                 )
+                iqm[panel] = (points, cis)
                 cells = ", ".join(
                     f"{m} {float(points[m][0]):.1f} "
                     f"[{float(cis[m][0][0]):.1f}, {float(cis[m][1][0]):.1f}]"
                     for m in scores
                 )
-                lines.append(f"- {experiment}, {panel}: {cells}")
+                lines.append(f"- {experiment}, {panel}: IQM {cells}")
+                base = scores.get(IMPROVEMENT_BASELINE)
+                pairs = {
+                    f"{m},{IMPROVEMENT_BASELINE}": (s, base)
+                    for m, s in scores.items()
+                    if base is not None and m != IMPROVEMENT_BASELINE
+                }
+                if pairs and hasattr(metrics, "probability_of_improvement"):
+                    p_points, p_cis = rly.get_interval_estimates(
+                        pairs, metrics.probability_of_improvement, reps=2000
+                    )
+                    improvement[panel] = (p_points, p_cis)
+                    cells = ", ".join(
+                        f"{pair.split(',')[0]} {float(p_points[pair]):.2f} "
+                        f"[{float(np.ravel(p_cis[pair])[0]):.2f}, "
+                        f"{float(np.ravel(p_cis[pair])[1]):.2f}]"
+                        for pair in pairs
+                    )
+                    lines.append(f"  - P(X > {IMPROVEMENT_BASELINE}): {cells}")
+            if out is not None and iqm:
+                lines += _rliable_figures(experiment, methods, iqm, improvement, out)
     except Exception as err:  # an optional extra; a failure of it must not cost the report
         lines.append(f"*rliable failed ({type(err).__name__}: {err}); statistics left out.*")
+    return lines
+
+
+def _rliable_figures(
+    experiment: str,
+    methods: dict[str, list[RunData]],
+    iqm: dict[str, tuple[Any, Any]],
+    improvement: dict[str, tuple[Any, Any]],
+    out: Path,
+) -> list[str]:
+    """rliable's own plots of the IQM (one column per panel) and of P(X > FO-PPO) per panel."""
+    from rliable import plot_utils
+
+    plt = _pyplot()
+    names = [m for m in order_methods(list(methods)) if all(m in p for p, _ in iqm.values())]
+    colours = _colours(names)
+    panels = list(iqm)
+    points = {m: np.array([float(iqm[p][0][m][0]) for p in panels]) for m in names}
+    cis = {
+        m: np.array([[float(iqm[p][1][m][i][0]) for p in panels] for i in (0, 1)]) for m in names
+    }
+    fig, _ = plot_utils.plot_interval_estimates(
+        points, cis, metric_names=[f"IQM {p}" for p in panels], algorithms=names,
+        colors=colours, xlabel="final return",
+    )  # fmt: skip
+    path = out / f"iqm_{_safe(experiment)}.png"
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    lines = [f"  ![IQM of {experiment}]({path.name})"]
+    for panel, (p_points, p_cis) in improvement.items():
+        fig, ax = plt.subplots(figsize=(4.2, 0.45 * len(p_points) + 1.0))
+        plot_utils.plot_probability_of_improvement(
+            p_points, {k: np.ravel(v) for k, v in p_cis.items()}, ax=ax
+        )
+        ax.set_title(f"{experiment}, {panel}", fontsize=9)
+        path = out / f"improvement_{_safe(experiment)}_{_safe(panel)}.png"
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        lines.append(f"  ![P(X > FO-PPO) on {panel}]({path.name})")
     return lines
 
 
@@ -427,6 +633,16 @@ def _experiment_order(root: Path, names: list[str]) -> list[str]:
     return [n for n in order if n in names] + sorted(n for n in names if n not in order)
 
 
+def _set_name(root: Path) -> str:
+    """A sweep folder's name for tables: its spec's name, else the folder's."""
+    import json
+
+    try:
+        return str(json.loads((root / "spec.json").read_text())["name"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return root.name
+
+
 def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.+-]", "_", name)
 
@@ -437,10 +653,15 @@ def build_report(
     heatmap_runs: Sequence[str | Path] | None = None,
     heatmaps: bool = True,
     claims: bool = True,
+    compare: Sequence[str | Path] = (),
+    analysis: str | Path | None = None,
 ) -> Path:
     """Write the report of the runs under ``root`` into ``out`` (default ``root/report``).
 
     ``claims=False`` leaves out the paper's claims (for experiments that are not the paper's).
+    ``compare`` names other sweep folders (e.g. the same sweep under another protocol) whose claim
+    verdicts stand beside this one's. ``analysis`` is a Markdown file written by a person (what
+    the numbers mean), included after the claims as it is.
 
     Returns:
         The path of report.md.
@@ -459,6 +680,12 @@ def build_report(
     grouped = group(finished)
     unfinished = group(r for r in runs if not r.finished)
     results = check_all(finished)
+    others = []
+    for other in compare:
+        other_runs, other_problems = load_runs(other)
+        problems += [f"{other}: {p}" for p in other_problems]
+        others.append((_set_name(Path(other)), check_all([r for r in other_runs if r.finished])))
+    comparisons: list[Comparison] = []
 
     md = [
         "# CROP reproduction report",
@@ -469,14 +696,18 @@ def build_report(
         "",
     ]
     if claims:
-        md += [
-            "## The paper's claims",
-            "",
-            CLAIMS_INTRO,
-            "",
-            *claims_table(results),
-            "",
-        ]
+        md += ["## The paper's claims", "", CLAIMS_INTRO, ""]
+        if others:
+            md += [
+                f"*Measured* and *Verdict* are this report's runs (`{_set_name(root)}`); the "
+                "columns after them are the same claims on "
+                + ", ".join(f"`{name}`" for name, _ in others)
+                + ".",
+                "",
+            ]
+        md += [*claims_table(results, others), ""]
+    if analysis is not None:
+        md += [Path(analysis).read_text(encoding="utf-8").rstrip(), ""]
     notes: list[str] = []
     for experiment in _experiment_order(root, list(grouped)):
         methods = grouped[experiment]
@@ -490,7 +721,10 @@ def build_report(
             "",
             f"![learning curves of {experiment}]({curves.name})",
             "",
-            f"*Figure: {experiment} learning curves. " + CURVE_CAPTION.format(last=last) + "*",
+            f"*Figure: {experiment} learning curves. "
+            + CURVE_CAPTION.format(last=last)
+            + (AUTHORS_CAPTION if authors_curves(exp_runs[0].env, VALIDATION) else "")
+            + "*",
             "",
             "Final returns: mean ± 95% t-interval over seeds. Steps to the threshold: median over "
             "seeds (— when at least half of them never reached it); *Reached*: seeds that did. "
@@ -499,7 +733,21 @@ def build_report(
             *experiment_table(methods, unfinished.get(experiment, {})),
             "",
             *not_evaluable(methods),
+            SUCCESS_INTRO,
+            "",
+            *success_table(methods),
+            "",
         ]
+        rows, found = authors_table(exp_runs[0].env, methods)
+        if rows:
+            comparisons += found
+            md += [
+                "Against the authors' published curves: their final value beside ours; *Inside*: "
+                "theirs lies in our 95% t-interval over seeds.",
+                "",
+                *rows,
+                "",
+            ]
         if heatmaps and not heatmap_runs:
             path, n = experiment_heatmaps(
                 experiment, methods, out / f"heatmaps_{_safe(experiment)}.png"
@@ -534,6 +782,10 @@ def build_report(
                     f"*Figure: greedy actions of `{run_dir}` on its training and evaluating envs.*",
                     "",
                 ]
+    if comparisons:
+        # after the claims (and analysis), before the experiments: where the summary belongs
+        at = md.index("## " + _experiment_order(root, list(grouped))[0])
+        md[at:at] = authors_summary(comparisons)
     md += [
         "## Methods",
         "",
@@ -541,7 +793,7 @@ def build_report(
         "",
         "## Aggregate statistics",
         "",
-        *rliable_section(grouped),
+        *rliable_section(grouped, out),
         "",
     ]
     not_done = [r for r in runs if not r.finished]
@@ -567,6 +819,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         heatmap_runs=args.heatmap,
         heatmaps=not args.no_heatmaps,
         claims=not args.no_claims,
+        compare=args.compare or (),
+        analysis=args.analysis,
     )
     console = Console()
     console.print(f"wrote {path}")
@@ -602,6 +856,20 @@ def add_parser(subparsers: Any) -> None:
         "--no-claims",
         action="store_true",
         help="leave out the paper's claims (for experiments that are not the paper's)",
+    )
+    p.add_argument(
+        "--compare",
+        action="append",
+        default=None,
+        metavar="DIR",
+        help="another sweep folder (e.g. the same sweep under the other protocol) whose claim "
+        "verdicts stand beside this one's; repeatable",
+    )
+    p.add_argument(
+        "--analysis",
+        default=None,
+        metavar="FILE",
+        help="a Markdown file of analysis to include after the claims",
     )
     p.set_defaults(func=cmd_report)
 

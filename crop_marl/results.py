@@ -74,6 +74,38 @@ def mean_ci(values: Sequence[float] | NDArray[Any], axis: int = 0) -> tuple[Any,
     return mean, half
 
 
+def _binomial_cdf(k: int, n: int, p: float) -> float:
+    """P(X <= k) for X ~ Binomial(n, p)."""
+    return sum(math.comb(n, i) * p**i * (1 - p) ** (n - i) for i in range(k + 1))
+
+
+def _bisect(f: Any, lo: float = 0.0, hi: float = 1.0) -> float:
+    """The root of an increasing ``f`` on [lo, hi] to ~1e-12 (60 halvings)."""
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if f(mid) < 0 else (lo, mid)
+    return (lo + hi) / 2
+
+
+def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """The exact (Clopper–Pearson) ``level`` interval of a success probability from k of n.
+
+    The lower bound is the p at which P(X >= k) = α/2, the upper the p at which P(X <= k) = α/2;
+    0 and 1 when k is 0 or n. No scipy needed.
+
+    Raises:
+        ValueError: not 0 <= k <= n, n >= 1 and 0 < level < 1.
+    """
+    if not (isinstance(n, int) and n >= 1 and isinstance(k, int) and 0 <= k <= n):
+        raise ValueError(f"need integers 0 <= k <= n and n >= 1, got k={k!r}, n={n!r}")
+    if not 0 < level < 1:
+        raise ValueError(f"level must be in (0, 1), got {level!r}")
+    alpha = 1 - level
+    low = 0.0 if k == 0 else _bisect(lambda p: (1 - _binomial_cdf(k - 1, n, p)) - alpha / 2)
+    high = 1.0 if k == n else _bisect(lambda p: alpha / 2 - _binomial_cdf(k, n, p))
+    return low, high
+
+
 @dataclass
 class RunData:
     """One run as the reports see it.

@@ -17,6 +17,7 @@ A spec file (see ``examples/specs/``)::
     stop = 40                       # optional: a number, "env" (the env's threshold) or false
     eval_envs = ["Maze7"]           # optional; default: the registry's evaluate_on
     methods = ["radius-ppo"]        # optional: a subset of the methods below, by name
+    seeds = 32                      # optional: this experiment's own seeds (a count or a list)
 
     [[method]]
     observation = "radius"          # a name, an inline table {type = "object", eta = 2}, or a list
@@ -48,7 +49,7 @@ TOP_KEYS = frozenset({"name", "description", "seeds", "defaults", "experiment", 
 SHARED_KEYS = frozenset(
     f.name for f in fields(RunConfig) if f.name not in {"seed", "env", "observation", "algo"}
 )
-EXPERIMENT_KEYS = SHARED_KEYS | {"name", "env", "methods"}
+EXPERIMENT_KEYS = SHARED_KEYS | {"name", "env", "methods", "seeds"}
 METHOD_KEYS = SHARED_KEYS | {"name", "observation", "algo"}
 
 _POSITIVE_INT = (
@@ -115,12 +116,15 @@ class SweepSpec:
             isinstance(steps_scale, (int, float)) and math.isfinite(steps_scale) and steps_scale > 0
         ):
             raise SpecError(f"{self.source}: --steps-scale must be > 0, got {steps_scale!r}")
-        seed_list = tuple(range(seeds)) if seeds is not None else self.seeds
+        override = tuple(range(seeds)) if seeds is not None else None
+        seed_lists = {e["name"]: override or e.get("seeds", self.seeds) for e in self.experiments}
         methods = {m["name"]: m for m in self.methods}
         runs = []
         # seed-major: a sweep stopped half-way holds every method with the same seeds
-        for seed in seed_list:
+        for seed in sorted(set().union(*seed_lists.values())):
             for exp in self.experiments:
+                if seed not in seed_lists[exp["name"]]:
+                    continue
                 for method_name in exp["methods"]:
                     method = methods[method_name]
                     config = _config(self.defaults, exp, method, seed)
@@ -240,14 +244,14 @@ def _keys(table: dict[str, Any], allowed: frozenset[str], source: str, where: st
         )
 
 
-def _seeds(value: Any, source: str) -> tuple[int, ...]:
+def _seeds(value: Any, source: str, table: str = "the top level") -> tuple[int, ...]:
     if _is_int(value) and value >= 1:
         return tuple(range(value))
     listed = isinstance(value, list) and value and all(_is_int(v) and v >= 0 for v in value)
     if listed and len(set(value)) == len(value):
         return tuple(value)
     raise SpecError(
-        f"{_where(source, 'the top level', 'seeds')}: expected a count >= 1 (seeds 0..N-1) or a "
+        f"{_where(source, table, 'seeds')}: expected a count >= 1 (seeds 0..N-1) or a "
         f"list of distinct integers >= 0, got {value!r}"
     )
 
@@ -314,6 +318,8 @@ def _experiment(
     _fields(table, source, where)
     out = dict(table)
     out.setdefault("name", Path(out["env"]).stem)
+    if "seeds" in out:  # this experiment's own seeds instead of the spec's
+        out["seeds"] = _seeds(out["seeds"], source, where)
     chosen = out.setdefault("methods", list(methods))
     if not isinstance(chosen, list) or not chosen or not all(isinstance(m, str) for m in chosen):
         raise SpecError(

@@ -168,7 +168,7 @@ def test_report_has_every_figure_and_table(sweep_dir, tmp_path):
     rows = [
         line
         for line in md.splitlines()
-        if line.startswith("| FO (PPO)") or line.startswith("| Radius CROP")
+        if line.startswith("| FO (PPO) (`") or line.startswith("| Radius CROP (`")
     ]
     assert len(rows) == 2
     for row in rows:
@@ -249,7 +249,7 @@ def test_rliable_statistics_when_it_is_installed(sweep_dir, monkeypatch):
     runs, _ = load_runs(sweep_dir)
     lines = rliable_section(group(runs))
     assert calls and calls[0] == {"full-ppo": (2, 1), "radius-ppo": (2, 1)}  # (seeds, tasks)
-    assert any(line.startswith("- HoleyGrid, validation: full-ppo ") for line in lines)
+    assert any(line.startswith("- HoleyGrid, validation: IQM full-ppo ") for line in lines)
     assert any("HoleyGridShift" in line and "[" in line for line in lines)
 
 
@@ -276,3 +276,87 @@ def test_report_without_claims_and_with_evaluations_a_policy_cannot_make(tmp_pat
     assert "The paper's claims" not in md
     assert "cannot be evaluated on Maze9" in md and "(9, 9) != the policy's (7, 7)" in md
     assert "Radius CROP (PPO) cannot" not in md and "Radius CROP cannot" not in md
+
+
+# -- the authors' curves, exact binomial intervals, protocols side by side -----------------------
+
+
+def test_clopper_pearson_known_values_and_errors():
+    from crop_marl.results import clopper_pearson
+
+    assert clopper_pearson(4, 8) == pytest.approx((0.15701, 0.84299), abs=1e-5)
+    assert clopper_pearson(0, 8) == pytest.approx((0.0, 0.36942), abs=1e-5)
+    assert clopper_pearson(8, 8) == pytest.approx((0.63058, 1.0), abs=1e-5)
+    low, high = clopper_pearson(3, 32)
+    assert (1 - high, 1 - low) == pytest.approx(clopper_pearson(29, 32))  # symmetric in k, n − k
+    for k, n in ((3, 2), (-1, 4), (1, 0)):
+        with pytest.raises(ValueError, match="0 <= k <= n"):
+            clopper_pearson(k, n)
+
+
+def test_authors_curves_cover_their_five_panels_with_our_method_names():
+    from crop_marl.reference import PANEL_FILES, authors_curves
+
+    assert len(PANEL_FILES) == 5
+    mazes7 = authors_curves("Mazes7", "validation")
+    assert sorted(mazes7) == sorted(
+        ["full-ppo", "radius-ppo", "action-ppo", "object-ppo", "rad-ppo", "full-a2c"]
+    )
+    # the last row of their Mazes7 training plot: FO-PPO 38.19 at 200k
+    assert mazes7["full-ppo"].steps[-1] == 200_000 and mazes7["full-ppo"].final == 38.19
+    assert authors_curves("Mazes11", "Maze11")["radius-ppo"].final == 28.35
+    assert authors_curves("Maze11", "validation") == {}  # they published no Maze11 plot
+    assert sorted(authors_curves("HoleyGrid", "validation")) == sorted(
+        ["full-ppo", "radius-ppo", "action-ppo", "object-ppo"]
+    )
+
+
+def test_compare_final_says_whether_the_authors_value_is_inside_our_interval():
+    from crop_marl.reference import compare_final
+
+    # the authors' Mazes7 finals: FO-PPO 38.19, Radius 34.21
+    found = compare_final(
+        "Mazes7", "validation", {"full-ppo": [37.0, 39.0, 38.0], "radius-ppo": [20.0, 22.0]}
+    )
+    by = {c.method: c for c in found}
+    assert set(by) == {"full-ppo", "radius-ppo"}
+    assert by["full-ppo"].inside and by["full-ppo"].n == 3
+    assert not by["radius-ppo"].inside
+    one_seed = compare_final("Mazes7", "validation", {"full-ppo": [38.19]})
+    assert not one_seed[0].inside  # no interval from one seed
+
+
+def test_report_compares_with_the_authors_and_another_protocol(sweep_dir, tmp_path):
+    other = tmp_path / "other"
+    shutil.copytree(sweep_dir, other)
+    (other / "spec.json").write_text(json.dumps({"name": "paper_modern"}))
+    analysis = tmp_path / "analysis.md"
+    analysis.write_text("## Analysis\n\nWhat the numbers mean.\n")
+    out = tmp_path / "report"
+    args = ["report", str(sweep_dir), "--out", str(out), "--no-heatmaps"]
+    assert main([*args, "--compare", str(other), "--analysis", str(analysis)]) == 0
+    md = (out / "report.md").read_text()
+    assert "| Measured (paper_modern) | Verdict (paper_modern) |" in md
+    assert "## Analysis\n\nWhat the numbers mean." in md
+    # the authors' HoleyGrid (Train) curves: FO and Radius compared, with a verdict each
+    assert "## Against the authors' published curves" in md
+    rows = [line for line in md.splitlines() if line.startswith("| Validation on HoleyGrid |")]
+    assert len(rows) == 2 and all(row.endswith(("| yes |", "| **no** |")) for row in rows)
+    assert "of 2** final values" in md
+    # exact binomial intervals of the seeds that reached the goal
+    assert "Clopper–Pearson" in md
+    assert any(line.startswith("| FO (PPO) | ") and "/2 [" in line for line in md.splitlines())
+    assert "Grey: the paper authors' published mean curves" in md
+
+
+def test_real_rliable_draws_iqm_and_probability_of_improvement(sweep_dir, tmp_path):
+    pytest.importorskip("rliable")
+    from crop_marl.report import rliable_section
+    from crop_marl.results import group
+
+    runs, _ = load_runs(sweep_dir)
+    lines = rliable_section(group(runs), tmp_path)
+    assert not any("rliable failed" in line for line in lines), lines
+    assert any(line.strip().startswith("- P(X > full-ppo): radius-ppo 0.") for line in lines)
+    for name in ("iqm_HoleyGrid.png", "improvement_HoleyGrid_validation.png"):
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name

@@ -1,0 +1,126 @@
+"""The paper authors' published learning curves, and how our runs compare with them.
+
+The curves are digitized from the authors' own plots (``crop_marl/authors_curves/``, see its
+README): the mean over their seeds for each method, on five panels. A panel is named as the
+reports name theirs: the training env's experiment and ``validation`` or an evaluating env's label.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .results import mean_ci
+
+CURVES_DIR = Path(__file__).parent / "authors_curves"
+
+PANEL_FILES: dict[tuple[str, str], str] = {
+    ("HoleyGrid", "validation"): "Train.csv",
+    ("Mazes7", "validation"): "Mazes7-Train.csv",
+    ("Mazes7", "Maze7"): "Mazes7-Test.csv",
+    ("Mazes11", "validation"): "Mazes11-Train.csv",
+    ("Mazes11", "Maze11"): "Mazes11-Test.csv",
+}
+"""(training env, panel) → the authors' curve file."""
+
+METHOD_NAMES = {
+    "full-ppo": "full-ppo",
+    "radius": "radius-ppo",
+    "action": "action-ppo",
+    "object": "object-ppo",
+    "rad": "rad-ppo",
+    "full-a2c": "full-a2c",
+}
+"""The authors' curve names → our method labels."""
+
+
+@dataclass(frozen=True)
+class Curve:
+    """One method's mean curve on one panel: (points,) steps and returns, and which points were
+    interpolated rather than read."""
+
+    steps: NDArray[np.float64]
+    returns: NDArray[np.float64]
+    interpolated: NDArray[np.bool_]
+
+    @property
+    def final(self) -> float:
+        """The value where the authors' line ends."""
+        return float(self.returns[-1])
+
+
+@cache
+def _load(name: str) -> dict[str, Curve]:
+    rows: dict[str, list[tuple[float, float, bool]]] = {}
+    with (CURVES_DIR / name).open(newline="", encoding="utf-8") as f:
+        for row in csv.DictReader(f):
+            method = METHOD_NAMES[row["method"]]
+            rows.setdefault(method, []).append(
+                (float(row["steps"]), float(row["return"]), row["interpolated"] == "1")
+            )
+    out = {}
+    for method, points in rows.items():
+        points.sort()
+        steps, returns, interpolated = (np.array(col) for col in zip(*points, strict=True))
+        out[method] = Curve(steps, returns, interpolated.astype(bool))
+    return out
+
+
+def authors_curves(env: str, panel: str) -> dict[str, Curve]:
+    """The authors' curves of ``panel`` for runs trained on ``env`` (empty if they published
+    none). ``env`` is the training env's name, ``panel`` ``"validation"`` or an eval label."""
+    name = PANEL_FILES.get((env, panel))
+    return dict(_load(name)) if name else {}
+
+
+def panels_with_curves() -> list[tuple[str, str]]:
+    return list(PANEL_FILES)
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """The authors' final value of one method on one panel beside ours.
+
+    Attributes:
+        env, panel, method: where.
+        authors: the authors' final value.
+        mean, half: our mean over seeds and the half-width of its 95% t-interval.
+        n: our seeds.
+    """
+
+    env: str
+    panel: str
+    method: str
+    authors: float
+    mean: float
+    half: float
+    n: int
+
+    @property
+    def inside(self) -> bool:
+        """The authors' value lies in our 95% interval (False with fewer than 2 seeds)."""
+        return math.isfinite(self.half) and abs(self.authors - self.mean) <= self.half
+
+
+def compare_final(env: str, panel: str, finals: dict[str, list[float]]) -> list[Comparison]:
+    """One :class:`Comparison` per method that both the authors and ``finals`` have.
+
+    Args:
+        finals: method → our seeds' final values on the panel.
+    """
+    out = []
+    for method, curve in authors_curves(env, panel).items():
+        values = [v for v in finals.get(method, []) if not math.isnan(v)]
+        if not values:
+            continue
+        mean, half = mean_ci(values)
+        out.append(
+            Comparison(env, panel, method, curve.final, float(mean), float(half), len(values))
+        )
+    return out
