@@ -46,6 +46,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from . import schedules
 from .stacked import (
     A2CSettings,
     PPOSettings,
@@ -78,13 +79,14 @@ LOG_INTERVAL = {"ppo": 1, "a2c": 100}
 
 # hyperparams the batched trainer supports: key → what values (None: any value SB3 accepts)
 _NUMBER = "a number"
+_SCHEDULE = "a number or a schedule"
 _SUPPORTED: dict[str, dict[str, str | None]] = {
     "common": {
-        "learning_rate": _NUMBER,
+        "learning_rate": _SCHEDULE,
         "n_steps": "an integer",
         "gamma": _NUMBER,
         "gae_lambda": _NUMBER,
-        "ent_coef": _NUMBER,
+        "ent_coef": _SCHEDULE,
         "vf_coef": _NUMBER,
         "max_grad_norm": _NUMBER,
         "normalize_advantage": "true or false",
@@ -120,8 +122,9 @@ def unsupported(config: RunConfig) -> str | None:
     """Why the batched trainer cannot train ``config`` (None: it can).
 
     It trains SB3's ``MlpPolicy`` with PPO or A2C on a ``Discrete`` action space, with the
-    hyperparams in ``_SUPPORTED`` given as plain numbers/booleans; SB3 features it does not
-    implement (gSDE, value clipping, ``target_kl``, custom policies or buffers) are refused.
+    hyperparams in ``_SUPPORTED`` given as plain numbers/booleans (``learning_rate`` and
+    ``ent_coef`` also as :mod:`crop_marl.schedules`); SB3 features it does not implement (gSDE,
+    value clipping, ``target_kl``, custom policies or buffers) are refused.
     """
     allowed = {**_SUPPORTED["common"], **_SUPPORTED.get(config.algo, {})}
     for key, value in sorted(config.hyperparams.items()):
@@ -141,7 +144,8 @@ def unsupported(config: RunConfig) -> str | None:
         kind = allowed[key]
         ok = (
             kind is None
-            or (kind == _NUMBER and _is_number(value))
+            or (kind in (_NUMBER, _SCHEDULE) and _is_number(value))
+            or (kind == _SCHEDULE and schedules.is_schedule(value))
             or (kind == "an integer" and isinstance(value, int) and not isinstance(value, bool))
             or (kind == "true or false" and isinstance(value, bool))
         )
@@ -185,14 +189,16 @@ def resolve_device(device: str, n_runs: int) -> torch.device:
 
 
 @dataclass
-class _Run:
-    """One run of a batch: its config, SB3 model, env, evaluation callback and generator."""
+class BatchRun:
+    """One run of a batch: its config, SB3 model, env, callback and generator (``run_dir``
+    None: a run that writes nothing, as the bench trains)."""
 
     config: RunConfig
-    run_dir: Path
+    run_dir: Path | None
     model: Any
     venv: Any
-    callback: ProtocolEval
+    callback: Any
+    evaluator: ProtocolEval | None
     rng: np.random.Generator
     t0: float = 0.0
     iteration: int = 0
@@ -204,20 +210,35 @@ class _Run:
         return int(self.model._total_timesteps)
 
 
-def _start_run(config: RunConfig, run_dir: Path, trainer_info: dict[str, Any]) -> _Run:
-    """Clear the run directory and build the run as :func:`crop_marl.train.train` would."""
+def make_run(
+    config: RunConfig, run_dir: Path | None = None, trainer_info: dict[str, Any] | None = None
+) -> BatchRun:
+    """Build a run as :func:`crop_marl.train.train` would: its native vec env and SB3 model
+    (seeded: SB3's initial parameters; schedules resolved as there), the callback that sets
+    scheduled attributes; with a ``run_dir``, cleared and given its config.json, TensorBoard
+    logger and :class:`~crop_marl.train.ProtocolEval`."""
+    from stable_baselines3.common.callbacks import CallbackList
     from stable_baselines3.common.logger import configure
 
     from .vec import make_vec_env
 
-    start_run_dir(config, run_dir, trainer_info)
+    if run_dir is not None:
+        start_run_dir(config, run_dir, trainer_info)
     venv = make_vec_env(config.env_options(), config.n_envs, config.seed, backend="native")
+    kwargs, per_update = schedules.resolve(config.hyperparams, config.steps)
     model = _algo_class(config.algo)(
-        "MlpPolicy", venv, seed=config.seed, device="cpu", verbose=0, **config.hyperparams
+        "MlpPolicy", venv, seed=config.seed, device="cpu", verbose=0, **kwargs
     )
-    model.set_logger(configure(str(run_dir / "tb"), ["tensorboard"]))
-    callback = ProtocolEval(config, run_dir, model.observation_space)
-    return _Run(config, run_dir, model, venv, callback, np.random.default_rng(config.seed))
+    callbacks: list[Any] = []
+    if per_update:
+        callbacks.append(schedules.ScheduleCallback(per_update, config.steps))
+    evaluator = None
+    if run_dir is not None:
+        model.set_logger(configure(str(run_dir / "tb"), ["tensorboard"]))
+        evaluator = ProtocolEval(config, run_dir, model.observation_space)
+        callbacks.append(evaluator)
+    rng = np.random.default_rng(config.seed)
+    return BatchRun(config, run_dir, model, venv, CallbackList(callbacks), evaluator, rng)
 
 
 def _check_model(model: Any, where: str) -> None:
@@ -250,11 +271,11 @@ class BatchTrainer:
     """Trains the runs of one batch to the end (see the module docstring).
 
     Args:
-        runs: the batch's runs, built by :func:`_start_run`, all with one :func:`batch_key`.
+        runs: the batch's runs, built by :func:`make_run`, all with one :func:`batch_key`.
         device: where the stacked networks and rollouts live.
     """
 
-    def __init__(self, runs: list[_Run], device: torch.device):
+    def __init__(self, runs: list[BatchRun], device: torch.device):
         self.runs = list(runs)
         self.device = device
         first = runs[0].model
@@ -271,6 +292,7 @@ class BatchTrainer:
         self.optimizer = _optimizer_for(self.stack, first.policy.optimizer)
         # per run (dim 0), set by train(): the last observations (S, slots, *obs_shape), whether
         # they start an episode (S, slots), the last step's dones (S, slots)
+        self.seconds = {"collect": 0.0, "update": 0.0}  # CPU time of rollouts and updates
         self.obs = np.zeros((0,), dtype=np.int8)
         self.episode_starts = np.zeros((0,), dtype=np.float32)
         self.dones = np.zeros((0,), dtype=bool)
@@ -289,7 +311,9 @@ class BatchTrainer:
         self.obs = np.stack([np.asarray(r.model._last_obs) for r in self.runs])
         self.episode_starts = np.ones((len(self.runs), self.slots), dtype=np.float32)
         while self.runs:
+            t0 = time.process_time()
             data = self._collect()
+            self.seconds["collect"] += time.process_time() - t0
             if data is None:
                 continue  # every run stopped at the start of this rollout
             for r in self.runs:
@@ -298,7 +322,9 @@ class BatchTrainer:
                 r.model._update_current_progress_remaining(r.model.num_timesteps, r.total)
                 if r.iteration % LOG_INTERVAL[self.algo] == 0:
                     _dump_logs(r.model, r.iteration)
+            t0 = time.process_time()
             self._update(data)
+            self.seconds["update"] += time.process_time() - t0
             ended = [s for s, r in enumerate(self.runs) if r.model.num_timesteps >= r.total]
             for s in ended:
                 self._finish(s)
@@ -310,8 +336,8 @@ class BatchTrainer:
         """One rollout of ``n_steps`` for every run (SB3's ``collect_rollouts``); None when every
         run's callback stopped it."""
         for s, r in enumerate(self.runs):
-            if r.model.num_timesteps >= getattr(r.callback, "next_eval", 0):
-                self.stack.store_sb3(s, r.model.policy)  # an evaluation is due: current params
+            if _may_evaluate(r, self.n_steps * self.slots):
+                self.stack.store_sb3(s, r.model.policy)  # the callback reads the current policy
             r.callback.on_rollout_start()
         T, n, dev = self.n_steps, self.slots, self.device
         S = len(self.runs)
@@ -455,9 +481,12 @@ class BatchTrainer:
         lr = r.extra.get("lr", float(r.model.lr_schedule(1.0)))
         policy.optimizer.load_state_dict(self.optimizer.sb3_state(s, policy, lr))
         r.model._last_obs = self.obs[s].copy()
-        r.summary = finish_run_dir(r.config, r.run_dir, r.model, r.callback, wall)
+        if r.run_dir is not None:
+            assert r.evaluator is not None  # make_run gives every run with a directory one
+            r.summary = finish_run_dir(r.config, r.run_dir, r.model, r.evaluator, wall)
         r.venv.close()
-        write_atomic(r.run_dir / "done", time.strftime("%Y-%m-%dT%H:%M:%S\n"))
+        if r.run_dir is not None:
+            write_atomic(r.run_dir / "done", time.strftime("%Y-%m-%dT%H:%M:%S\n"))
 
     def _drop(self, ended: list[int]) -> list[int]:
         """Remove the runs ``ended`` from the batch; returns the indices kept."""
@@ -469,6 +498,14 @@ class BatchTrainer:
             self.dones = self.dones[keep]
         self.runs = [self.runs[s] for s in keep]
         return keep
+
+
+def _may_evaluate(run: BatchRun, rollout: int) -> bool:
+    """Whether the run's evaluator may read its policy during a rollout of ``rollout`` steps
+    from now (at its start after an update, or at a step within it before the update)."""
+    if run.evaluator is None:
+        return False
+    return run.model.num_timesteps + rollout >= run.evaluator.next_eval
 
 
 @dataclass
@@ -571,7 +608,7 @@ def train_batch(
             "vec": "native",
             "batch": [configs[i].run_name for i in todo],
         }
-        runs = [_start_run(configs[i], paths[i], info) for i in todo]
+        runs = [make_run(configs[i], paths[i], info) for i in todo]
         BatchTrainer(runs, dev).train()
         for i, r in zip(todo, runs, strict=True):
             summaries[i] = r.summary
@@ -582,7 +619,9 @@ def train_batch(
 __all__ = [
     "AUTO_CUDA_RUNS",
     "DEVICES",
+    "BatchRun",
     "BatchTrainer",
+    "make_run",
     "batch_key",
     "resolve_device",
     "resolved_hyperparams",

@@ -29,6 +29,13 @@ Keys of the JSON (stable; every rate in steps per second, CPU time):
   ``train_profile.env_step_us.{ceiling,supersuit,native}``: one PPO rollout step in its parts
   (HoleyGrid Full, 4 envs): int8 → float tensor, the policy's forward pass (sampling included)
   and a step of each vector env (the ceiling's do-nothing DummyVecEnv, each backend).
+- ``train_batched_speedup``, ``train_batched_speedup_32``: timesteps/s of the batched trainer
+  (:mod:`crop_marl.batched`) training 8 and 32 runs at once over SB3's PPO with the native vec
+  env and fast_torch (what ``crop-marl train --vec native`` runs), the same PPO settings and
+  budget per run, HoleyGrid Radius; ``train_batched.steps_per_second.{sb3,1,8,32}`` the rates
+  (the batched ones summed over the runs), ``train_batched.update_share.{1,8,32}`` the share of
+  the batched trainer's CPU time in updates (the rest: rollouts), and
+  ``train_batched.update_ms_per_minibatch.{1,8,32}`` one minibatch step of all runs.
 - ``eval_share.Mazes7``: share of a short :func:`crop_marl.train.train` run's wall time spent in
   evaluation (Radius, 100 stochastic episodes on Mazes7 and Maze7 every 8192 steps);
   ``eval_share.Mazes7_projected_200k``: the same costs projected to the protocol's 200k budget.
@@ -81,6 +88,7 @@ TARGETS: dict[str, tuple[str, str, float]] = {  # key: (what, ">=" or "<=", boun
     f"env.parallel.{MULTI_ENV}.radius": ("4-agent HoleyGrid radius (env steps)", ">=", 50e3),
     **{f"train_ratio_to_ceiling.{o}": (f"PPO {o}, native vec / ceiling", ">=", 0.95) for o in OBS},
     "sweep_scaling": ("sweep, 2 workers / 1 worker", ">=", 1.8),
+    "train_batched_speedup": ("batched trainer, 8 runs / SB3 native+fast_torch", ">=", 4.0),
     f"eval_share.{EVAL_ENV}_projected_200k": (f"evaluation share, {EVAL_ENV} 200k run", "<=", 0.10),
 }
 
@@ -499,6 +507,77 @@ def _train_profile(budget: Budget) -> dict[str, float]:
     return {k: 1e6 / v for k, v in _median_rates(samplers, budget.reps).items()}
 
 
+# --------------------------------------------------------------------------- batched trainer
+
+BATCHED_RUNS = (1, 8, 32)
+BATCHED_OBS = "radius"
+
+
+def _batched_sample(n_runs: int, budget: Budget) -> tuple[float, float, float]:
+    """(timesteps/s summed over the runs, update share, ms per minibatch step) of the batched
+    trainer training ``n_runs`` seeds of HoleyGrid Radius, ``budget.train_steps`` each."""
+    import torch
+
+    from .batched import BatchTrainer, make_run
+    from .train import RunConfig
+
+    runs = [
+        make_run(
+            RunConfig(
+                env="HoleyGrid",
+                observation=BATCHED_OBS,
+                seed=seed,
+                steps=budget.train_steps,
+                n_envs=VEC_COPIES,
+                hyperparams=dict(budget.train_hyper),
+                trainer="batched",
+            )
+        )
+        for seed in range(n_runs)
+    ]
+    trainer = BatchTrainer(runs, torch.device("cpu"))
+    t0 = _cpu()
+    trainer.train()
+    took = _cpu() - t0
+    model = runs[0].model
+    minibatches = model._n_updates * -(-model.n_steps * model.env.num_envs // model.batch_size)
+    update = trainer.seconds["update"]
+    return n_runs * model.num_timesteps / took, update / took, 1e3 * update / max(minibatches, 1)
+
+
+def bench_batched(budget: Budget) -> dict[str, float]:
+    """The batched trainer at 1, 8 and 32 runs against SB3 (native vec env, fast_torch), PPO on
+    HoleyGrid Radius with the same settings and budget per run, in interleaved rounds (order
+    reversed every other round); speed-ups are taken within a round, figures are medians."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    options = {"env": "HoleyGrid", "observation": BATCHED_OBS}
+    samples: dict[str, list[float]] = {}
+    try:
+        for rnd in range(budget.train_reps):
+            order: list[int | str] = ["sb3", *BATCHED_RUNS]
+            rates: dict[int | str, float] = {}
+            for what in order if rnd % 2 == 0 else reversed(order):
+                if what == "sb3":
+                    run = _train_sample(lambda: _make_project_vec(options, "native"), True, budget)
+                    rates["sb3"] = run.rate
+                    continue
+                rate, share, ms = _batched_sample(int(what), budget)
+                rates[what] = rate
+                samples.setdefault(f"train_batched.update_share.{what}", []).append(share)
+                samples.setdefault(f"train_batched.update_ms_per_minibatch.{what}", []).append(ms)
+            for what, rate in rates.items():
+                samples.setdefault(f"train_batched.steps_per_second.{what}", []).append(rate)
+            samples.setdefault("train_batched_speedup", []).append(rates[8] / rates["sb3"])
+            samples.setdefault("train_batched_speedup_32", []).append(rates[32] / rates["sb3"])
+            samples.setdefault("train_batched_speedup_1", []).append(rates[1] / rates["sb3"])
+    finally:
+        torch.set_num_threads(threads)
+    return {k: statistics.median(v) for k, v in samples.items()}
+
+
 # --------------------------------------------------------------------------- evaluation share
 
 
@@ -592,6 +671,7 @@ SECTIONS: dict[str, Callable[[Budget], dict[str, float]]] = {
     "obs": bench_obs,
     "vec": bench_vec,
     "train": bench_train,
+    "batched": bench_batched,
     "eval": bench_eval,
     "sweep": bench_sweep,
 }
@@ -747,6 +827,20 @@ def print_tables(result: dict[str, Any], console: Any = None) -> None:
             + ", ".join(
                 f"{b} {result[f'train_profile.env_step_us.{b}']:.1f}"
                 for b in ("ceiling", *BACKENDS)
+            )
+        )
+    if "train_batched_speedup" in result:
+        rate = result["train_batched.steps_per_second.sb3"]
+        console.print(
+            f"batched trainer, PPO on HoleyGrid {BATCHED_OBS} (timesteps/s, summed over runs): "
+            f"SB3 native+fast_torch {rate:,.0f}; "
+            + "; ".join(
+                f"{n} run{'s' if n > 1 else ''} "
+                f"{result[f'train_batched.steps_per_second.{n}']:,.0f} "
+                f"(×{result[f'train_batched.steps_per_second.{n}'] / rate:.2f}, updates "
+                f"{result[f'train_batched.update_share.{n}']:.0%}, "
+                f"{result[f'train_batched.update_ms_per_minibatch.{n}']:.2f} ms a minibatch)"
+                for n in BATCHED_RUNS
             )
         )
     if f"eval_share.{EVAL_ENV}" in result:

@@ -306,3 +306,74 @@ def test_steps_to_40_distribution_matches_sb3(tmp_path: Path) -> None:
         f", permutation test of the means of log steps p = {p:.3f}"
     )
     assert p > 0.01
+
+
+# -- the authors' protocol options (step_limit, schedules, eval_timing) --------------------------
+
+
+def test_terminate_step_limit_is_not_bootstrapped(tmp_path: Path, monkeypatch) -> None:
+    """With step_limit='terminate' no slot is ever bootstrapped; with 'truncate' some are."""
+    import crop_marl.batched as batched
+
+    calls: list[int] = []
+    real = batched.BatchTrainer._bootstrap
+
+    def counting(self, rewards, items):  # type: ignore[no-untyped-def]
+        calls.append(len(items))
+        return real(self, rewards, items)
+
+    monkeypatch.setattr(batched.BatchTrainer, "_bootstrap", counting)
+    short = {"max_steps": 5, "steps": 512}
+    train_batch([config(**short)], [tmp_path / "t"], device="cpu")
+    assert sum(calls) > 0
+    calls.clear()
+    train_batch([config(**short, step_limit="terminate")], [tmp_path / "x"], device="cpu")
+    assert calls == []
+    saved = json.loads((tmp_path / "x" / "config.json").read_text())["config"]
+    assert saved["step_limit"] == "terminate"
+
+
+def test_a2c_schedules_are_applied_per_update(tmp_path: Path) -> None:
+    hyper = {
+        "learning_rate": {"schedule": "linear", "start": 5e-4, "end": 0.0},
+        "ent_coef": {"schedule": "linear", "start": 0.1, "end": 0.001, "steps": 495_000},
+        "vf_coef": 0.25,
+        "max_grad_norm": 40,
+        "rms_prop_eps": 0.1,
+    }
+    common = {"algo": "a2c", "steps": 1000, "eval_every": 1000, "hyperparams": hyper}
+    assert unsupported(config(**common)) is None
+    train_batch([config(**common)], [tmp_path / "b"], device="cpu")
+    train(config(**common, trainer="sb3", vec="native"), tmp_path / "s")
+    ours, theirs = (A2C.load(tmp_path / d / "model.zip", device="cpu") for d in ("b", "s"))
+    assert ours.ent_coef == pytest.approx(theirs.ent_coef) == pytest.approx(0.1 * (1 - 1000 / 5e5))
+    assert ours.policy.optimizer.param_groups[0]["lr"] == 0.0  # the last update's rate
+    assert ours.policy.optimizer.defaults["eps"] == 0.1
+    assert [r["steps"] for r in rows(tmp_path / "b")] == [r["steps"] for r in rows(tmp_path / "s")]
+
+
+def test_a2c_schedule_changes_the_update(tmp_path: Path) -> None:
+    """A decaying learning rate trains other parameters than the constant start value."""
+    constant = config(algo="a2c", steps=200, eval_every=200, hyperparams={"learning_rate": 5e-4})
+    decaying = config(
+        algo="a2c",
+        steps=200,
+        eval_every=200,
+        hyperparams={"learning_rate": {"schedule": "linear", "start": 5e-4, "end": 0.0}},
+    )
+    train_batch([constant, decaying], [tmp_path / "c", tmp_path / "d"], device="cpu")
+    a, b = (parameters(A2C.load(tmp_path / d / "model.zip")) for d in ("c", "d"))
+    assert any(not torch.allclose(p, q, atol=1e-6) for p, q in zip(a, b, strict=True))
+
+
+@pytest.mark.parametrize("stop", [None, -1000.0])
+def test_before_update_timing_matches_sb3(tmp_path: Path, stop: float | None) -> None:
+    common = {"eval_timing": "before_update", "steps": 1024, "eval_every": 256, "stop": stop}
+    train_batch([config(**common)], [tmp_path / "b"], device="cpu")
+    train(config(**common, trainer="sb3", vec="native"), tmp_path / "s")
+    assert [r["steps"] for r in rows(tmp_path / "b")] == [r["steps"] for r in rows(tmp_path / "s")]
+    sb, ss = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("b", "s"))
+    assert sb["steps"] == ss["steps"] and sb["stopped_early"] == ss["stopped_early"]
+    assert evaluated(tmp_path / "b")[:2] == evaluated(tmp_path / "s")[:2]  # 0 and before update 1
+    if stop is not None:
+        assert sb["steps"] == 256  # the first rollout's evaluation stops it, before any update

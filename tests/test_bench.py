@@ -47,6 +47,14 @@ def expected_keys() -> set[str]:
     keys |= {"eval_share.Mazes7", "eval_share.Mazes7_projected_200k"}
     keys |= {"eval_seconds_per_evaluation.Mazes7"}
     keys |= {"sweep_scaling", "sweep_seconds.1", "sweep_seconds.2"}
+    keys |= {"train_batched_speedup", "train_batched_speedup_32", "train_batched_speedup_1"}
+    keys |= {"train_batched.steps_per_second.sb3"}
+    for n in (1, 8, 32):
+        keys |= {
+            f"train_batched.steps_per_second.{n}",
+            f"train_batched.update_share.{n}",
+            f"train_batched.update_ms_per_minibatch.{n}",
+        }
     return keys
 
 
