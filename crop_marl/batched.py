@@ -464,6 +464,7 @@ class BatchTrainer:
             m._n_updates += updates
             r.extra["lr"] = float(lr[s])
             logger = m.logger
+            logger.record("train/learning_rate", float(lr[s]))  # as _update_learning_rate does
             for key, values in stats.values.items():
                 logger.record(key, float(values[s]))
             logger.record("train/explained_variance", self._explained[s])

@@ -52,6 +52,17 @@ def evaluated(run_dir: Path) -> list[dict[str, str]]:
     ]
 
 
+def tensorboard_tags(run_dir: Path) -> set[str]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    tags: set[str] = set()
+    for events in (run_dir / "tb").iterdir():
+        acc = EventAccumulator(str(events))
+        acc.Reload()
+        tags |= set(acc.Tags()["scalars"])
+    return tags
+
+
 def parameters(model: Any) -> list[torch.Tensor]:
     return [p.detach() for p in model.policy.parameters()]
 
@@ -81,7 +92,7 @@ def test_run_directory_is_sb3s(tmp_path: Path) -> None:
         "batch": [ours.run_name],
     }
     assert "trainer" not in cb
-    assert list((a / "tb").iterdir())  # TensorBoard events
+    assert tensorboard_tags(a) == tensorboard_tags(b)  # SB3's train/, rollout/, time/ and eval/
     model = PPO.load(a / "model.zip", device="cpu")
     assert model.num_timesteps == 1024
     action, _ = model.predict(np.zeros(model.observation_space.shape, dtype=np.int8))
