@@ -555,9 +555,11 @@ def ppo_update(
     max_norm = torch.as_tensor(settings.max_grad_norm, dtype=torch.float32, device=device)
     offsets = torch.arange(S, device=device)[:, None] * N
     zero = torch.zeros((), device=device)
-    # SB3's logged figures, one per run and minibatch: pg loss, value loss, entropy loss,
-    # clip fraction, approx KL (written in place: a few small reductions a minibatch)
-    logs = torch.zeros(5, settings.n_epochs, len(batches), S, device=device)
+    # what SB3 logs, per sample of each minibatch (written in place, reduced once at the end):
+    # min(surrogates), squared value error, −entropy, clipped or not, approx KL
+    size = batches[0].stop - batches[0].start
+    shape = (settings.n_epochs, len(batches), S, size)
+    logs = [torch.zeros(shape, device=device) for _ in range(5)]
     A = model.A
     for epoch in range(settings.n_epochs):
         perm = torch.as_tensor(permutations[epoch], device=device)
@@ -575,7 +577,8 @@ def ppo_update(
             n = mb.stop - mb.start
             x = obs[:, mb]
             logits, values = model.forward(x)
-            log_softmax = torch.log_softmax(logits, -1)
+            # log-softmax through logsumexp: the same values, faster over 4 actions
+            log_softmax = logits - torch.logsumexp(logits, -1, keepdim=True)
             probs = log_softmax.exp()
             log_ratio = torch.gather(log_softmax, 2, actions[:, mb]) - old_log_prob[:, mb]
             ratio = log_ratio.exp()
@@ -597,13 +600,25 @@ def ppo_update(
             model.backward(x, dlogits, dvalues)
             model.clip_grad_norm(max_norm)
             optimizer.step(settings.lr)
-            log = logs[:, epoch, k]
-            torch.mean(torch.minimum(surrogate, surrogate_clipped), (1, 2), out=log[0])
-            torch.mean(value_error * value_error, 1, out=log[1])
-            torch.mean(neg_entropy, (1, 2), out=log[2])
-            torch.mean((ratio != clipped).float(), (1, 2), out=log[3])
-            torch.mean((ratio - 1) - log_ratio, (1, 2), out=log[4])
-    host = logs.cpu().numpy().astype(np.float64)
+            if n == size:
+                out = [log[epoch, k] for log in logs]
+                torch.minimum(surrogate, surrogate_clipped, out=out[0].view(S, n, 1))
+                torch.mul(value_error, value_error, out=out[1])
+                out[2].copy_(neg_entropy.view(S, n))
+                out[3].view(S, n, 1).copy_(ratio != clipped)
+                torch.sub(ratio - 1, log_ratio, out=out[4].view(S, n, 1))
+            else:  # a last, shorter minibatch: its means, spread over a row
+                parts = (
+                    torch.minimum(surrogate, surrogate_clipped),
+                    value_error * value_error,
+                    neg_entropy,
+                    (ratio != clipped).float(),
+                    (ratio - 1) - log_ratio,
+                )
+                for log, part in zip(logs, parts, strict=True):
+                    log[epoch, k] = part.reshape(S, n).mean(1, keepdim=True)
+    # (figure, epoch, minibatch, run)
+    host = np.stack([log.mean(-1).cpu().numpy() for log in logs]).astype(np.float64)
     last = host[:, -1, -1]  # SB3 logs the last minibatch's total loss
     loss = (
         -last[0] + np.asarray(settings.ent_coef) * last[2] + np.asarray(settings.vf_coef) * last[1]

@@ -313,8 +313,9 @@ def test_steps_to_40_distribution_matches_sb3(tmp_path: Path) -> None:
         theirs.append(steps_to(tmp_path / "s" / c.run_name))
     p = permutation_p_value(ours, np.array(theirs))
     print(
-        f"steps to 40: batched median {np.median(ours):.0f}, SB3 median {np.median(theirs):.0f}"
-        f", permutation test of the means of log steps p = {p:.3f}"
+        f"\nsteps to 40, 16 seeds: batched {sorted(ours.tolist())} (median {np.median(ours):.0f})"
+        f"\n                      SB3     {sorted(theirs)} (median {np.median(theirs):.0f})"
+        f"\ntwo-sided permutation test of the mean ranks (Mann-Whitney's statistic): p = {p:.3f}"
     )
     assert p > 0.01
 
