@@ -10,12 +10,12 @@ Environments::
 
 from __future__ import annotations
 
-from .augment import Rad
-from .crop import Action, Composed, Full, Object, Radius, make_observation
-from .grid import Layout, LayoutError, load_layout, parse_layout
-from .gym_env import GridEnv, register_all
-from .parallel_env import GridParallelEnv, env, parallel_env, raw_env
-from .registry import EnvSpec, get_spec, names
+from .env.augment import Rad
+from .env.crop import Action, Composed, Full, Object, Radius, make_observation
+from .env.grid import Layout, LayoutError, load_layout, parse_layout
+from .env.gym_env import GridEnv, register_all
+from .env.parallel_env import GridParallelEnv, env, parallel_env, raw_env
+from .env.registry import EnvSpec, get_spec, names
 
 __version__ = "0.1.0"
 

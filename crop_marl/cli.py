@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from .argtypes import positive_int
-from .crop import make_observation, parse_observation_arg
+from .env.crop import make_observation, parse_observation_arg
 
 
 def _observation(text: str) -> Any:
@@ -32,7 +32,7 @@ def cmd_envs(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from .registry import get_spec, names
+    from .env.registry import get_spec, names
 
     table = Table(title="crop_marl environments")
     for col in (
@@ -68,8 +68,8 @@ def cmd_envs(args: argparse.Namespace) -> int:
 def cmd_render(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from .parallel_env import GridParallelEnv
-    from .render import coverage_rgb, layout_rgb, mosaic, rgb_array, save_png
+    from .env.parallel_env import GridParallelEnv
+    from .env.render import coverage_rgb, layout_rgb, mosaic, rgb_array, save_png
 
     env = GridParallelEnv(
         args.env,
@@ -94,15 +94,15 @@ def cmd_render(args: argparse.Namespace) -> int:
         + (f", {core.observation.describe()})" if args.observation else ")")
     )
     if args.ansi:
-        from .render import ansi
+        from .env.render import ansi
 
         print(ansi(core.world))
     return 0
 
 
 def _config_from_args(args: argparse.Namespace):
-    from .registry import get_spec
-    from .train import RunConfig
+    from .env.registry import get_spec
+    from .rl.train import RunConfig
 
     stop = None
     if args.stop is not None:
@@ -165,7 +165,7 @@ def print_summary(summary: dict[str, Any], run_dir: Path) -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from .train import train
+    from .rl.train import train
 
     config = _config_from_args(args)
     config.validate()
@@ -179,7 +179,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from .train import evaluate_run
+    from .rl.train import evaluate_run
 
     table = Table(title=f"evaluation of {args.run_dir}")
     for col in ("env", "episodes", "return", "per agent", "success", "holes", "collisions"):
@@ -202,7 +202,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from .demo import run_demo
+    from .experiments.demo import run_demo
 
     run_demo(Path(args.out), seed=args.seed, steps=args.steps)
     return 0
@@ -307,7 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=positive_int, default=200_000, help="budget per run")
     p.set_defaults(func=cmd_demo)
 
-    from . import bench, report, sweep
+    from .experiments import bench, report, sweep
 
     for module in (sweep, report, bench):
         module.add_parser(sub)

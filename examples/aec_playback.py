@@ -12,8 +12,8 @@ import argparse
 from pathlib import Path
 
 import crop_marl
-from crop_marl.grid import ACTION_NAMES
-from crop_marl.train import RunConfig, load_run, train
+from crop_marl.env.grid import ACTION_NAMES
+from crop_marl.rl.train import RunConfig, load_run, train
 
 
 def main() -> None:

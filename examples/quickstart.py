@@ -9,7 +9,7 @@ import gymnasium
 import numpy as np
 
 import crop_marl
-from crop_marl.train import RunConfig, evaluate_run, train
+from crop_marl.rl.train import RunConfig, evaluate_run, train
 
 
 def main() -> None:

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from crop_marl import bench
 from crop_marl.cli import main
+from crop_marl.experiments import bench
 
 OBS = ("full", "radius", "action", "object", "rad")
 

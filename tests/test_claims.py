@@ -1,4 +1,4 @@
-"""crop_marl.claims: the paper's claims C1-C8 over synthetic metrics tables.
+"""crop_marl.experiments.claims: the paper's claims C1-C8 over synthetic metrics tables.
 
 A "paper-like" table — numbers shaped like the paper's Figures 3 and 5 — holds every claim; each
 test then changes one thing and checks the verdict moves to "not held" or "not run".
@@ -11,8 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from crop_marl import claims
-from crop_marl.claims import (
+from crop_marl.experiments import claims
+from crop_marl.experiments.claims import (
     A2C,
     ACTION,
     FO,
@@ -28,7 +28,7 @@ from crop_marl.claims import (
     find_experiment,
     steps_to_median,
 )
-from crop_marl.results import RunData, group
+from crop_marl.experiments.results import RunData, group
 
 EVERY = 8192
 SEEDS = range(8)

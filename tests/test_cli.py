@@ -11,7 +11,7 @@ import pytest
 
 from crop_marl.argtypes import positive_int
 from crop_marl.cli import build_parser, main
-from crop_marl.train import is_finished
+from crop_marl.rl.train import is_finished
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

@@ -1,5 +1,5 @@
-"""crop_marl.crop: the CROP observation functions, checked against arrays worked out by hand from
-the layout text, their spaces, the observation spec API and their use as supersuit transforms.
+"""crop_marl.env.crop: the CROP observation functions, checked against arrays worked out by hand
+from the layout text, their spaces, the observation spec API and their use as supersuit transforms.
 
 HoleyGrid, with (row, col) indices::
 
@@ -33,7 +33,7 @@ import supersuit
 from gymnasium.spaces import Box
 
 import crop_marl
-from crop_marl.crop import (
+from crop_marl.env.crop import (
     Action,
     Composed,
     Full,
@@ -47,7 +47,7 @@ from crop_marl.crop import (
     parse_observation_arg,
     radius,
 )
-from crop_marl.grid import FIELD, GOAL, HOLE, OTHER, WALL
+from crop_marl.env.grid import FIELD, GOAL, HOLE, OTHER, WALL
 
 pytestmark = pytest.mark.filterwarnings(
     "ignore:The observation contains negative numbers:UserWarning"

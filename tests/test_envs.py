@@ -18,10 +18,10 @@ from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test, ren
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import crop_marl
-from crop_marl import render
-from crop_marl.crop import Action, Object, Radius
-from crop_marl.grid import AGENT, FIELD
-from crop_marl.registry import get_spec
+from crop_marl.env import render
+from crop_marl.env.crop import Action, Object, Radius
+from crop_marl.env.grid import AGENT, FIELD, optimal_return
+from crop_marl.env.registry import get_spec
 
 UP, RIGHT, DOWN, LEFT = range(4)
 PZ_ENVS = ["HoleyGrid", "HoleyGrid_2a", "HoleyGrid_4a", "Maze7", "Mazes7"]
@@ -253,7 +253,7 @@ def test_gym_view_rules():
 def test_optimal_return_by_walking_a_shortest_path(name):
     expected = OPTIMAL_RETURNS[name]
     layout = get_spec(name).layouts[0]
-    assert crop_marl.grid.optimal_return(layout) == expected
+    assert optimal_return(layout) == expected
     actions = bfs_actions(np.array(layout.grid), tuple(int(v) for v in layout.starts[0]))
     assert len(actions) == 50 - expected
     # Parallel view

@@ -1,4 +1,4 @@
-"""The batched evaluator (crop_marl.evaluate.run_episodes) against hand-worked episodes.
+"""The batched evaluator (crop_marl.rl.evaluate.run_episodes) against hand-worked episodes.
 
 HoleyGrid (agent_0 at (1, 1); HoleyGrid_2a adds agent_1 at (2, 1)), rows and columns from 0::
 
@@ -21,10 +21,10 @@ import pytest
 import torch
 from conftest import bfs_actions
 
-import crop_marl.evaluate as evaluate
-from crop_marl.evaluate import EvalResult, run_episodes, sb3_policy
-from crop_marl.parallel_env import GridParallelEnv
-from crop_marl.registry import Protocol, get_spec
+import crop_marl.rl.evaluate as evaluate
+from crop_marl.env.parallel_env import GridParallelEnv
+from crop_marl.env.registry import Protocol, get_spec
+from crop_marl.rl.evaluate import EvalResult, run_episodes, sb3_policy
 
 UP, RIGHT, DOWN, LEFT = range(4)
 AGENT = 2
@@ -165,7 +165,7 @@ def test_same_seed_same_episodes() -> None:
 def untrained_ppo():
     from stable_baselines3 import PPO
 
-    from crop_marl.vec import make_vec_env
+    from crop_marl.rl.vec import make_vec_env
 
     venv = make_vec_env({"env": "Maze7", "observation": "radius"}, n_envs=1)
     return PPO("MlpPolicy", venv, seed=0, device="cpu")

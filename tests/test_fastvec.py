@@ -1,4 +1,5 @@
-"""The native vector env gives what the supersuit stack gives, step for step (crop_marl.fastvec)."""
+"""The native vector env (crop_marl.rl.fastvec) gives what the supersuit stack gives, step for
+step."""
 
 from __future__ import annotations
 
@@ -9,9 +10,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from crop_marl.fastvec import NativeVecEnv
-from crop_marl.train import RunConfig, train
-from crop_marl.vec import BACKENDS, TeamMonitor, make_vec_env
+from crop_marl.rl.fastvec import NativeVecEnv
+from crop_marl.rl.train import RunConfig, train
+from crop_marl.rl.vec import BACKENDS, TeamMonitor, make_vec_env
 
 
 def assert_same_info(a: dict[str, Any], b: dict[str, Any], where: str) -> None:

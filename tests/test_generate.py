@@ -1,4 +1,4 @@
-"""crop_marl.generate: the DFS and Wilson maze generators and the pools built from them."""
+"""crop_marl.env.generate: the DFS and Wilson maze generators and the pools built from them."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ from collections import deque
 import numpy as np
 import pytest
 
-from crop_marl.generate import dfs_maze, maze_pool, wilson_maze
-from crop_marl.grid import FIELD, GOAL, WALL, shortest_path
-from crop_marl.registry import get_spec
+from crop_marl.env.generate import dfs_maze, maze_pool, wilson_maze
+from crop_marl.env.grid import FIELD, GOAL, WALL, shortest_path
+from crop_marl.env.registry import get_spec
 
 POOLS = {7: "Mazes7", 9: "Mazes9", 11: "Mazes11", 13: "Mazes13", 15: "Mazes15"}
 DISTINCT = {7: "DistinctMazes7", 9: "DistinctMazes9", 11: "DistinctMazes11"}

@@ -1,4 +1,4 @@
-"""crop_marl.grid: cell codes, actions, layout parsing and validation, shortest paths."""
+"""crop_marl.env.grid: cell codes, actions, layout parsing and validation, shortest paths."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import pytest
 from conftest import DESIGN_LAYOUTS, OPTIMAL_RETURNS
 
 import crop_marl
-from crop_marl import grid
-from crop_marl.grid import (
+from crop_marl.env import grid
+from crop_marl.env.grid import (
     LayoutError,
     extra_starts,
     free_cells,
@@ -19,7 +19,7 @@ from crop_marl.grid import (
     parse_layout,
     shortest_path,
 )
-from crop_marl.registry import get_spec
+from crop_marl.env.registry import get_spec
 
 HOLEY = "\n".join(DESIGN_LAYOUTS["HoleyGrid"])
 

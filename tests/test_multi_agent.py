@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from crop_marl.train import RunConfig, evaluate_run, train
+from crop_marl.rl.train import RunConfig, evaluate_run, train
 
 
 @pytest.mark.slow

@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import crop_marl
-from crop_marl.crop import (
+from crop_marl.env.crop import (
     Action,
     Object,
     Radius,
@@ -20,8 +20,8 @@ from crop_marl.crop import (
     object_offsets,
     radius,
 )
-from crop_marl.grid import AGENT, FIELD, GOAL, HOLE, OTHER, WALL, LayoutError, parse_layout
-from crop_marl.registry import EnvSpec
+from crop_marl.env.grid import AGENT, FIELD, GOAL, HOLE, OTHER, WALL, LayoutError, parse_layout
+from crop_marl.env.registry import EnvSpec
 
 SETTINGS = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

@@ -1,4 +1,4 @@
-"""crop_marl.report and crop_marl.results: reading run directories, statistics, the report.
+"""crop_marl.experiments.report and .results: reading run directories, statistics, the report.
 
 The report tests train four tiny runs (Full and Radius PPO, two seeds, 2k steps) once per module
 and then work only from their directories.
@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from crop_marl.cli import main
-from crop_marl.report import build_report
-from crop_marl.results import (
+from crop_marl.experiments.report import build_report
+from crop_marl.experiments.results import (
     RunData,
     held_curves,
     load_run,
@@ -27,7 +27,7 @@ from crop_marl.results import (
     step_grid,
     t_critical,
 )
-from crop_marl.train import RunConfig, train
+from crop_marl.rl.train import RunConfig, train
 
 TINY = dict(
     env="HoleyGrid",
@@ -229,8 +229,8 @@ def test_rliable_statistics_when_it_is_installed(sweep_dir, monkeypatch):
     import sys
     import types
 
-    from crop_marl.report import rliable_section
-    from crop_marl.results import group
+    from crop_marl.experiments.report import rliable_section
+    from crop_marl.experiments.results import group
 
     calls = []
 

@@ -1,4 +1,4 @@
-"""crop_marl.sweep_spec and crop_marl.sweep: specs, runs in worker processes, failure, resume.
+"""crop_marl.experiments.sweep_spec and .sweep: specs, runs in worker processes, failure, resume.
 
 The end-to-end tests run real (tiny) sweeps: the tiny spec with the local backend, a sweep
 SIGKILLed mid-run and resumed, a failing run, and the Ray backend on a local Ray instance.
@@ -18,11 +18,11 @@ from pathlib import Path
 import pytest
 
 from crop_marl.cli import main
-from crop_marl.registry import get_spec
-from crop_marl.results import read_metrics
-from crop_marl.sweep import RunLock, install, run_sweep, select
-from crop_marl.sweep_spec import SpecError, load_spec, parse_spec
-from crop_marl.train import is_finished
+from crop_marl.env.registry import get_spec
+from crop_marl.experiments.results import read_metrics
+from crop_marl.experiments.sweep import RunLock, install, run_sweep, select
+from crop_marl.experiments.sweep_spec import SpecError, load_spec, parse_spec
+from crop_marl.rl.train import is_finished
 
 ROOT = Path(__file__).resolve().parents[1]
 SPECS = ROOT / "examples" / "specs"
@@ -296,7 +296,7 @@ def test_run_lock_is_exclusive_until_released(tmp_path):
 
 
 def test_install_moves_a_packed_run_into_place_in_one_step(tmp_path):
-    from crop_marl.sweep import _pack
+    from crop_marl.experiments.sweep import _pack
 
     src = tmp_path / "src"
     src.mkdir()

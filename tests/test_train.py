@@ -1,4 +1,5 @@
-"""One training run (crop_marl.train): schedule, run directory, seeding, resuming, stopping, errors.
+"""One training run (crop_marl.rl.train): schedule, run directory, seeding, resuming, stopping and
+errors.
 
 Fast tests train tiny budgets (PPO with ``n_steps=256`` on 2 env copies: a 512-step rollout);
 the learning test at the end is marked slow.
@@ -18,8 +19,8 @@ import torch
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.logger import Logger
 
-import crop_marl.train as train_module
-from crop_marl.train import (
+import crop_marl.rl.train as train_module
+from crop_marl.rl.train import (
     EvalTarget,
     ProtocolEval,
     RunConfig,
@@ -31,7 +32,7 @@ from crop_marl.train import (
     train,
     use_fused_adam,
 )
-from crop_marl.vec import make_vec_env
+from crop_marl.rl.vec import make_vec_env
 
 TINY = {"n_envs": 2, "hyperparams": {"n_steps": 256}}  # 512 SB3 steps a rollout
 METRICS = ("return", "success", "holes", "collisions", "length")

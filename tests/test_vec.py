@@ -1,4 +1,4 @@
-"""The supersuit → SB3 vector stack (crop_marl.vec) and the supersuit 3.11.0 faults it fixes.
+"""The supersuit → SB3 vector stack (crop_marl.rl.vec) and the supersuit 3.11.0 faults it fixes.
 
 Each fix has a test that passes with it and, beside it, the plain supersuit equivalent marked
 ``xfail(strict=True)``: it shows the fault today and turns red the day upstream fixes it (then
@@ -26,9 +26,9 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecMonitor
 
-from crop_marl.evaluate import run_episodes
-from crop_marl.parallel_env import GridParallelEnv
-from crop_marl.vec import KeepEndedAgents, SeededSB3VecEnv, TeamMonitor, make_vec_env
+from crop_marl.env.parallel_env import GridParallelEnv
+from crop_marl.rl.evaluate import run_episodes
+from crop_marl.rl.vec import KeepEndedAgents, SeededSB3VecEnv, TeamMonitor, make_vec_env
 
 UP, RIGHT, DOWN, LEFT = range(4)
 AGENT = 2

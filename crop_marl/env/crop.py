@@ -26,8 +26,8 @@ Every type is a small frozen object with three faces:
   project's envs know; this skips the search.
 
 The module-level functions (:func:`radius`, :func:`action`, :func:`object_offsets`) are the plain
-functional forms. RAD lives in :mod:`crop_marl.augment`; :func:`make_observation` builds any type
-from a name, a dict of parameters or a list (a composition).
+functional forms. RAD lives in :mod:`crop_marl.env.augment`; :func:`make_observation` builds any
+type from a name, a dict of parameters or a list (a composition).
 """
 
 from __future__ import annotations

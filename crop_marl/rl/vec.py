@@ -18,7 +18,7 @@ PettingZoo 1.27) gets something wrong; each has a test that fails without it (te
 - :class:`TeamMonitor` replaces VecMonitor, which counts one episode per agent slot.
 
 ``make_vec_env(..., backend="native")`` gives the same vector env without supersuit
-(:class:`crop_marl.fastvec.NativeVecEnv` under the same TeamMonitor): same slots, seeding,
+(:class:`crop_marl.rl.fastvec.NativeVecEnv` under the same TeamMonitor): same slots, seeding,
 observations, rewards, dones and infos, at ~6x the step rate. supersuit stays the default and the
 reference that the native backend is tested against (tests/test_fastvec.py).
 """
@@ -35,7 +35,7 @@ from pettingzoo.utils.wrappers import BaseParallelWrapper
 from stable_baselines3.common.vec_env import VecMonitor
 from supersuit.vector.sb3_vector_wrapper import SB3VecEnvWrapper
 
-from .parallel_env import GridParallelEnv
+from ..env.parallel_env import GridParallelEnv
 
 
 class KeepEndedAgents(BaseParallelWrapper):
@@ -119,7 +119,7 @@ class TeamMonitor(VecMonitor):
     over the agents ``r``, the length in env steps ``l``, and the time ``t``.
 
     SB3's ``evaluate_policy`` and ``EvalCallback`` wait for an episode on every slot, so on a
-    multi-agent vec env they never return: evaluate with :mod:`crop_marl.evaluate` instead.
+    multi-agent vec env they never return: evaluate with :mod:`crop_marl.rl.evaluate` instead.
     """
 
     def __init__(self, venv: Any, agents_per_env: int):
@@ -158,7 +158,7 @@ class TeamMonitor(VecMonitor):
 
 
 BACKENDS = ("supersuit", "native")
-"""``supersuit``: the reference stack above. ``native``: :class:`crop_marl.fastvec.NativeVecEnv`,
+"""``supersuit``: the reference stack above. ``native``: :class:`crop_marl.rl.fastvec.NativeVecEnv`,
 the same slots, seeding, dones and infos without supersuit, several times faster."""
 
 
@@ -171,7 +171,7 @@ def make_vec_env(
     """The SB3 vector env of ``n_envs`` copies of ``GridParallelEnv(**env_options)``.
 
     Args:
-        env_options: keyword arguments of :class:`~crop_marl.parallel_env.GridParallelEnv`.
+        env_options: keyword arguments of :class:`~crop_marl.env.parallel_env.GridParallelEnv`.
         n_envs: env copies; the vector env has ``n_envs · n_agents`` slots.
         seed: copy i is reset with ``seed + i`` at the first reset (SB3's ``seed()`` overrides).
         backend: ``"supersuit"`` (the reference) or ``"native"`` (same results, faster).

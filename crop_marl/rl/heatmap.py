@@ -8,10 +8,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ..env.grid import ACTIONS, FIELD
+from ..env.parallel_env import GridParallelEnv
+from ..env.render import layout_rgb
 from .evaluate import Policy
-from .grid import ACTIONS, FIELD
-from .parallel_env import GridParallelEnv
-from .render import layout_rgb
 
 NO_ACTION = -1
 

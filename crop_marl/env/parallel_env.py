@@ -27,7 +27,7 @@ obs, rewards, terminations, truncations, infos = env.step({a: 1 for a in env.age
 Per agent, the chosen observation of its *full observation*: the grid of cell codes (0 Wall,
 1 Field, 2 the agent itself, 3 Goal, 4 Hole, 5 another agent).
 Full: `Box(0, 5, (rows, cols), int8)`;
-each CROP has its own space (see `crop_marl.crop`).
+each CROP has its own space (see `crop_marl.env.crop`).
 
 ## Action
 

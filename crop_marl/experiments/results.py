@@ -1,6 +1,6 @@
 """Results of runs, read back from their directories, and the statistics reports draw from them.
 
-Everything here reads only what :func:`crop_marl.train.train` saved (config.json, metrics.csv,
+Everything here reads only what :func:`crop_marl.rl.train.train` saved (config.json, metrics.csv,
 summary.json, the ``done`` marker, an ``error.txt`` a sweep left) and is pure numpy afterwards, so
 the claim checker and the tests can build :class:`RunData` tables of their own.
 
@@ -221,7 +221,7 @@ def load_run(run_dir: str | Path, experiment: str | None = None) -> RunData:
         FileNotFoundError: no config.json.
         ValueError: unreadable files of a finished run.
     """
-    from .registry import get_spec
+    from ..env.registry import get_spec
 
     run_dir = Path(run_dir)
     config_file = run_dir / "config.json"

@@ -10,8 +10,8 @@
 - ``heatmaps_<experiment>.png`` — the greedy action in every free cell of the experiment's first
   evaluating env, Full Observation vs Radius, first finished seed of each (the paper's Figure 4);
   ``--heatmap RUN_DIR ...`` draws the given runs instead, on their training and evaluating envs.
-- ``report.md`` — the claims C1-C8 (:mod:`crop_marl.claims`), a table per experiment, the methods'
-  observation parameters, and IQM statistics when ``rliable`` is installed.
+- ``report.md`` — the claims C1-C8 (:mod:`crop_marl.experiments.claims`), a table per experiment,
+  the methods' observation parameters, and IQM statistics when ``rliable`` is installed.
 """
 
 from __future__ import annotations
@@ -85,7 +85,7 @@ def eval_labels(methods: dict[str, list[RunData]]) -> list[str]:
 
 def env_threshold(name: str) -> float:
     """The registry's solved bar for an eval label (``Maze7``, ``HoleyGrid@4a``); NaN if unknown."""
-    from .registry import get_spec
+    from ..env.registry import get_spec
 
     try:
         return get_spec(name.split("@")[0]).threshold
@@ -175,11 +175,11 @@ def heatmap_panels(
         targets: ``"first"`` — its first evaluating env; ``"all"`` — its training env and every
             evaluating env.
     """
-    from .evaluate import sb3_policy
-    from .heatmap import action_map
-    from .parallel_env import GridParallelEnv
-    from .train import _check_space
-    from .train import load_run as load_model
+    from ..env.parallel_env import GridParallelEnv
+    from ..rl.evaluate import sb3_policy
+    from ..rl.heatmap import action_map
+    from ..rl.train import _check_space
+    from ..rl.train import load_run as load_model
 
     assert run.run_dir is not None
     config, model = load_model(run.run_dir)
@@ -206,7 +206,7 @@ def experiment_heatmaps(
     experiment: str, methods: dict[str, list[RunData]], path: Path
 ) -> tuple[Path | None, list[str]]:
     """Full vs Radius (first finished seed of each) on the experiment's first evaluating env."""
-    from .heatmap import save_action_maps
+    from ..rl.heatmap import save_action_maps
 
     panels, notes = [], []
     for m in HEATMAP_METHODS:
@@ -285,9 +285,9 @@ def experiment_table(
 
 CLAIMS_INTRO = (
     "Each claim is checked on the finished runs by the rule in *Checked as* (thresholds are "
-    "named constants in `crop_marl/claims.py`). *Final* is the mean over seeds of each run's "
-    "last evaluation (for early-stopped runs, the evaluation at which they stopped); *steps "
-    "to 40* is the median over seeds of the first evaluation with Validation Return ≥ 40, "
+    "named constants in `crop_marl/experiments/claims.py`). *Final* is the mean over seeds of "
+    "each run's last evaluation (for early-stopped runs, the evaluation at which they stopped); "
+    "*steps to 40* is the median over seeds of the first evaluation with Validation Return ≥ 40, "
     "a run that never got there counting as never. A claim is *not run* when its experiment "
     "or one of its methods has no finished run."
 )
@@ -449,7 +449,7 @@ def build_report(
         FileNotFoundError: no run directories under ``root``, or a ``heatmap_runs`` entry that
             is not a finished run.
     """
-    from . import __version__
+    from .. import __version__
 
     root = Path(root)
     out = Path(out) if out is not None else root / "report"
@@ -517,7 +517,7 @@ def build_report(
                     "",
                 ]
     if heatmaps and heatmap_runs:
-        from .heatmap import save_action_maps
+        from ..rl.heatmap import save_action_maps
 
         md += ["## Action heatmaps", ""]
         for run_dir in heatmap_runs:

@@ -10,7 +10,7 @@ torch's generator seeded with ``seed`` (its state restored afterwards, so evalua
 a training run's own draws): an evaluation is reproducible and every evaluation point of a run
 sees the same draws.
 
-Episodes are played on :class:`~crop_marl.core.GridCore` copies, the state and observation logic
+Episodes are played on :class:`~crop_marl.env.core.GridCore` copies, the state and observation logic
 the Parallel env wraps, without its per-step dicts and infos: the same episodes as through
 ``GridParallelEnv``'s API (its generator seeded the same way and drawn from in the same order;
 tests/test_evaluate.py checks them against a plain loop over that API), about twice as fast.
@@ -26,8 +26,8 @@ import numpy as np
 from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
-from .core import GridCore
-from .engine import BLOCKED_BY_AGENT, FELL_IN_HOLE, REACHED_GOAL
+from ..env.core import GridCore
+from ..env.engine import BLOCKED_BY_AGENT, FELL_IN_HOLE, REACHED_GOAL
 
 Policy = Callable[[NDArray[Any], bool], NDArray[np.int64]]
 """(batch of observations, deterministic) → (batch,) actions."""

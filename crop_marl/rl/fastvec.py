@@ -1,7 +1,7 @@
-"""A native SB3 vector env over :class:`~crop_marl.parallel_env.GridParallelEnv` copies.
+"""A native SB3 vector env over :class:`~crop_marl.env.parallel_env.GridParallelEnv` copies.
 
 ``make_vec_env(..., backend="native")`` builds it; it does in one class what the supersuit stack
-of :mod:`crop_marl.vec` does in four (``KeepEndedAgents`` → ``pettingzoo_env_to_vec_env_v1`` →
+of :mod:`crop_marl.rl.vec` does in four (``KeepEndedAgents`` → ``pettingzoo_env_to_vec_env_v1`` →
 ``concat_vec_envs_v1`` → ``SeededSB3VecEnv``), with the same results:
 
 - slots are copies × agents, copy-major: slot ``k · n_agents + j`` is agent ``j`` of copy ``k``;
@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
-from .parallel_env import GridParallelEnv
+from ..env.parallel_env import GridParallelEnv
 
 
 class NativeVecEnv(VecEnv):
@@ -36,7 +36,7 @@ class NativeVecEnv(VecEnv):
     ``n_envs · n_agents`` slots (see the module docstring for the semantics).
 
     Args:
-        env_options: keyword arguments of :class:`~crop_marl.parallel_env.GridParallelEnv`.
+        env_options: keyword arguments of :class:`~crop_marl.env.parallel_env.GridParallelEnv`.
         n_envs: env copies.
     """
 

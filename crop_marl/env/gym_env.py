@@ -5,7 +5,7 @@ import gymnasium, crop_marl
 env = gymnasium.make("crop_marl/Mazes7-v0", observation="radius")
 ```
 Arguments, observation, action, rewards and infos are those of the PettingZoo form
-(:mod:`crop_marl.parallel_env`) with one agent. The ids are registered with the env's step limit
+(:mod:`crop_marl.env.parallel_env`) with one agent. The ids are registered with the env's step limit
 as ``max_episode_steps``; to raise it pass both: ``make(id, max_steps=150, max_episode_steps=150)``
 (Gymnasium's TimeLimit would otherwise cut the episode at the registered limit).
 """
@@ -30,7 +30,7 @@ NAMESPACE = "crop_marl"
 
 
 class GridEnv(gymnasium.Env):
-    """One agent on a holey gridworld or maze; see :mod:`crop_marl.parallel_env` for the rules."""
+    """One agent on a holey gridworld or maze; the rules: :mod:`crop_marl.env.parallel_env`."""
 
     metadata = {"render_modes": RENDER_MODES, "render_fps": 4}
     reward_range = (STEP_REWARD + HOLE_REWARD, STEP_REWARD + GOAL_REWARD)
@@ -92,7 +92,7 @@ def register_all() -> list[str]:
         if env_id not in gymnasium.registry:
             gymnasium.register(
                 id=env_id,
-                entry_point="crop_marl.gym_env:GridEnv",
+                entry_point="crop_marl.env.gym_env:GridEnv",
                 kwargs={"env": name},
                 max_episode_steps=int(entry.get("max_steps", 100)),
                 reward_threshold=registry.threshold(name),

@@ -1,10 +1,11 @@
 """Sweeps: every (experiment, method, seed) of a spec, in parallel, resumable at any moment.
 
-``crop-marl sweep SPEC --out DIR`` runs each run of the spec (:mod:`crop_marl.sweep_spec`) that is
-not finished yet into ``DIR/<experiment>/<run_name>``:
+``crop-marl sweep SPEC --out DIR`` runs each run of the spec
+(:mod:`crop_marl.experiments.sweep_spec`) that is not finished yet into
+``DIR/<experiment>/<run_name>``:
 
 - A run directory with ``done`` is never redone; one without is cleared and run from scratch
-  (:func:`crop_marl.train.train` does both), so a sweep can be stopped at any moment — Ctrl-C,
+  (:func:`crop_marl.rl.train.train` does both), so a sweep can be stopped at any moment — Ctrl-C,
   SIGKILL, a lost machine — and the same command resumes it.
 - Local backend (default): one worker process per run, at most ``--workers`` at a time (default:
   one per core), each with one torch thread. Workers come from a ``forkserver`` that has imported
@@ -47,11 +48,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .argtypes import positive_float, positive_int
+from ..argtypes import positive_float, positive_int
 
 if TYPE_CHECKING:  # the CLI imports this module for every command: keep torch out of it
+    from ..rl.train import RunConfig
     from .sweep_spec import PlannedRun, SweepSpec
-    from .train import RunConfig
 
 BACKENDS = ("local", "ray")
 ERROR_FILE = "error.txt"
@@ -155,7 +156,7 @@ class RunLock:
 
 
 def write_error(run_dir: Path, text: str) -> Path:
-    from .train import write_atomic
+    from ..rl.train import write_atomic
 
     run_dir.mkdir(parents=True, exist_ok=True)
     path = run_dir / ERROR_FILE
@@ -192,7 +193,7 @@ def _local_worker(config: RunConfig, run_dir: str, lock_file: str) -> None:
     if not lock.acquire():
         sys.exit(EXIT_BUSY)
     try:
-        from .train import train
+        from ..rl.train import train
 
         train(config, run_dir)
     except Exception:
@@ -208,7 +209,9 @@ def _context(start: bool = False) -> Any:
         ctx = multiprocessing.get_context("forkserver")
         # imported once in the server; every worker forked from it starts without the ~4 s import
         # torch._dynamo is imported by the first Adam step (~1.3 s a run) unless preloaded here
-        ctx.set_forkserver_preload(["crop_marl.sweep", "crop_marl.train", "torch._dynamo"])
+        ctx.set_forkserver_preload(
+            ["crop_marl.experiments.sweep", "crop_marl.rl.train", "torch._dynamo"]
+        )
         if start:
             from multiprocessing import forkserver
 
@@ -218,7 +221,7 @@ def _context(start: bool = False) -> Any:
 
 
 def _local_outcome(run: PlannedRun, out: Path, exitcode: int | None, seconds: float) -> Outcome:
-    from .train import is_finished
+    from ..rl.train import is_finished
 
     run_dir = run.run_dir(out)
     if exitcode == 0 and is_finished(run_dir):
@@ -293,7 +296,7 @@ def _pack(folder: Path) -> bytes:
 
 def _ray_train(config: RunConfig) -> dict[str, Any]:
     """A Ray task: train in a temporary folder on this node, return the run directory packed."""
-    from .train import train
+    from ..rl.train import train
 
     tmp = Path(tempfile.mkdtemp(prefix="crop-marl-"))
     run_dir = tmp / config.run_name
@@ -399,7 +402,7 @@ def _ray_outcome(ray: Any, ref: Any, run: PlannedRun, out: Path, seconds: float)
 
 def write_resolved_spec(out: Path, resolved: dict[str, Any]) -> Path:
     """``out/spec.json``; a previous one that differs is kept as ``spec.<time>.json``."""
-    from .train import write_atomic
+    from ..rl.train import write_atomic
 
     out.mkdir(parents=True, exist_ok=True)
     path = out / "spec.json"
@@ -460,8 +463,8 @@ def run_sweep(
     elif backend == "local" and not dry_run:
         _context(start=True)  # before our own torch import below, which it then overlaps
 
+    from ..rl.train import is_finished
     from .sweep_spec import load_spec
-    from .train import is_finished
 
     console = console or Console(stderr=True, soft_wrap=True)  # whole lines in logs
     spec = spec if not isinstance(spec, (str, Path)) else load_spec(spec)

@@ -55,8 +55,8 @@ class GridCore:
     """One environment's resolved options and live state.
 
     Args:
-        env: a registered name (``crop_marl.registry.names()``), a layout file path, or a spec.
-        observation: any observation spec (:func:`crop_marl.crop.make_observation`).
+        env: a registered name (``crop_marl.env.registry.names()``), a layout file path, or a spec.
+        observation: any observation spec (:func:`crop_marl.env.crop.make_observation`).
         n_agents: agents on the grid; default the layout's ``A`` count. Extra agents start on
             free cells of column 1, then 2, …; fewer take the first starts in reading order.
         max_steps: truncation limit; default the registry's.

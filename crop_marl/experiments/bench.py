@@ -15,8 +15,8 @@ Keys of the JSON (stable; every rate in steps per second, CPU time):
 - ``obs_us.{full,radius,action,object,rad}``: µs per call of each observation function on a
   HoleyGrid full observation, agent cell given (as the envs call it).
 - ``vec.supersuit_path``, ``vec.native``, ``vec.dummy_gym``: slot-steps/s of
-  :func:`crop_marl.vec.make_vec_env` (4 copies of HoleyGrid, Full) with each backend, and of SB3's
-  ``DummyVecEnv`` over 4 Gymnasium views (with ``VecMonitor``).
+  :func:`crop_marl.rl.vec.make_vec_env` (4 copies of HoleyGrid, Full) with each backend, and of
+  SB3's ``DummyVecEnv`` over 4 Gymnasium views (with ``VecMonitor``).
 - ``train.ceiling.{obs}``, ``train.supersuit.{obs}``, ``train.native.{obs}``: PPO (SB3 defaults,
   MlpPolicy, 4 envs, 1 torch thread) timesteps/s on HoleyGrid, the ceiling being the same PPO on
   a do-nothing env with the same observation space in a ``DummyVecEnv``.
@@ -29,7 +29,7 @@ Keys of the JSON (stable; every rate in steps per second, CPU time):
   ``train_profile.env_step_us.{ceiling,supersuit,native}``: one PPO rollout step in its parts
   (HoleyGrid Full, 4 envs): int8 → float tensor, the policy's forward pass (sampling included)
   and a step of each vector env (the ceiling's do-nothing DummyVecEnv, each backend).
-- ``eval_share.Mazes7``: share of a short :func:`crop_marl.train.train` run's wall time spent in
+- ``eval_share.Mazes7``: share of a short :func:`crop_marl.rl.train.train` run's wall time spent in
   evaluation (Radius, 100 stochastic episodes on Mazes7 and Maze7 every 8192 steps);
   ``eval_share.Mazes7_projected_200k``: the same costs projected to the protocol's 200k budget.
 - ``sweep_scaling``: time(1 worker) / time(2 workers) for the same small set of identical runs;
@@ -63,7 +63,7 @@ MULTI_ENV = "HoleyGrid_4a"
 VEC_COPIES = 4
 EVAL_ENV = "Mazes7"
 EVAL_BUDGET = 200_000
-BACKENDS = ("supersuit", "native")  # crop_marl.vec.BACKENDS, without importing SB3 for the CLI
+BACKENDS = ("supersuit", "native")  # crop_marl.rl.vec.BACKENDS, without importing SB3 for the CLI
 FAST = "native_fast_torch"  # the native vec env with RunConfig.fast_torch
 VEC_KEYS = {"supersuit": "supersuit_path", "native": "native"}
 
@@ -175,7 +175,7 @@ def _actions(n: int = 4096, seed: int = 0) -> list[int]:
 
 
 def _parallel_runner(env_name: str, obs: str, count_agents: bool = False) -> Callable[[int], int]:
-    from .parallel_env import GridParallelEnv
+    from ..env.parallel_env import GridParallelEnv
 
     env = GridParallelEnv(env_name, observation=obs)
     acts, k = _actions(), 0
@@ -197,7 +197,7 @@ def _parallel_runner(env_name: str, obs: str, count_agents: bool = False) -> Cal
 
 
 def _aec_runner(env_name: str, obs: str) -> Callable[[int], int]:
-    from .parallel_env import env as aec_env
+    from ..env.parallel_env import env as aec_env
 
     env = aec_env(env_name, observation=obs)
     acts, k = _actions(), 0
@@ -223,7 +223,7 @@ def _aec_runner(env_name: str, obs: str) -> Callable[[int], int]:
 
 
 def _gym_runner(env_name: str, obs: str) -> Callable[[int], int]:
-    from .gym_env import GridEnv
+    from ..env.gym_env import GridEnv
 
     env = GridEnv(env_name, observation=obs)
     acts, k = _actions(), 0
@@ -265,8 +265,8 @@ def _sampler(run: Callable[[int], int], seconds: float, chunk: int = 500) -> Cal
 
 def bench_obs(budget: Budget) -> dict[str, float]:
     """µs per call of each observation function, cycling over HoleyGrid's free cells."""
-    from .core import GridCore
-    from .grid import AGENT, free_cells
+    from ..env.core import GridCore
+    from ..env.grid import AGENT, free_cells
 
     samplers = {}
     for obs in OBS:
@@ -296,7 +296,7 @@ def bench_obs(budget: Budget) -> dict[str, float]:
 
 
 def _make_project_vec(env_options: dict[str, Any], backend: str, seed: int = 0) -> Any:
-    from .vec import make_vec_env
+    from ..rl.vec import make_vec_env
 
     return make_vec_env(env_options, VEC_COPIES, seed, backend=backend)
 
@@ -304,7 +304,7 @@ def _make_project_vec(env_options: dict[str, Any], backend: str, seed: int = 0) 
 def _dummy_gym(obs: str) -> Any:
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
-    from .gym_env import GridEnv
+    from ..env.gym_env import GridEnv
 
     return VecMonitor(DummyVecEnv([lambda: GridEnv("HoleyGrid", observation=obs)] * VEC_COPIES))
 
@@ -378,7 +378,7 @@ def bench_train(budget: Budget) -> dict[str, float]:
     """
     import torch
 
-    from .parallel_env import GridParallelEnv
+    from ..env.parallel_env import GridParallelEnv
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -433,7 +433,7 @@ class _TrainRun:
 def _train_sample(make_venv: Callable[[], Any], fast_torch: bool, budget: Budget) -> _TrainRun:
     from stable_baselines3 import PPO
 
-    from .train import fast_torch_learning
+    from ..rl.train import fast_torch_learning
 
     venv = make_venv()
     model = PPO("MlpPolicy", venv, seed=0, device="cpu", verbose=0, **budget.train_hyper)
@@ -464,7 +464,7 @@ def _train_profile(budget: Budget) -> dict[str, float]:
     from stable_baselines3 import PPO
     from stable_baselines3.common.utils import obs_as_tensor
 
-    from .parallel_env import GridParallelEnv
+    from ..env.parallel_env import GridParallelEnv
 
     options = {"env": "HoleyGrid", "observation": "full"}
     venvs = {b: _make_project_vec(options, b) for b in BACKENDS}
@@ -503,7 +503,7 @@ def _train_profile(budget: Budget) -> dict[str, float]:
 
 
 def bench_eval(budget: Budget) -> dict[str, float]:
-    from .train import RunConfig, train
+    from ..rl.train import RunConfig, train
 
     config = RunConfig(
         env=EVAL_ENV,
@@ -548,7 +548,7 @@ def _sweep_spec(budget: Budget, workers: int) -> Any:
 
 
 def bench_sweep(budget: Budget) -> dict[str, float]:
-    """Wall time of :func:`crop_marl.sweep.run_sweep` over the same runs with 1 and 2 workers."""
+    """Wall time of :func:`crop_marl.experiments.sweep.run_sweep`, same runs, 1 and 2 workers."""
     import io
 
     from rich.console import Console
@@ -608,7 +608,7 @@ def _cpu_model() -> str:
 
 
 def _meta(budget: Budget) -> dict[str, Any]:
-    from .train import versions
+    from ..rl.train import versions
 
     return {
         "mode": budget.mode,

@@ -21,8 +21,9 @@ POOL_KEYS = frozenset({"generator", "size", "count", "seed", "exclude", "distinc
 
 def envs_dir() -> Path:
     """The folder with the layout files: inside the installed wheel, else the repository's."""
-    packaged = Path(__file__).parent / "envs"
-    return packaged if packaged.is_dir() else Path(__file__).parent.parent / "envs"
+    package = Path(__file__).parent.parent  # crop_marl/ (this file is crop_marl/env/registry.py)
+    packaged = package / "envs"
+    return packaged if packaged.is_dir() else package.parent / "envs"
 
 
 @dataclass(frozen=True)

@@ -34,11 +34,11 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from .augment import Rad
-from .crop import Composed, ObservationType, make_observation
+from ..env.augment import Rad
+from ..env.crop import Composed, ObservationType, make_observation
+from ..env.parallel_env import GridParallelEnv
+from ..env.registry import get_spec
 from .evaluate import EvalResult, run_episodes, sb3_policy
-from .parallel_env import GridParallelEnv
-from .registry import get_spec
 from .vec import BACKENDS, make_vec_env
 
 ALGOS = ("ppo", "a2c")
@@ -110,7 +110,7 @@ class RunConfig:
         hyperparams: keyword overrides for the SB3 algorithm.
         threads: torch threads (1 is fastest for these small networks).
         vec: vector-env backend, ``"supersuit"`` (the reference stack) or ``"native"`` (same
-            results, faster); see :func:`crop_marl.vec.make_vec_env`.
+            results, faster); see :func:`crop_marl.rl.vec.make_vec_env`.
         fast_torch: the same algorithm, about 25% faster (PPO): torch's fused Adam kernel and no
             argument checks in ``torch.distributions``; see :func:`use_fused_adam` and
             :func:`distribution_checks`.

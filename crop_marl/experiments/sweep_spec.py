@@ -24,7 +24,7 @@ A spec file (see ``examples/specs/``)::
     name = "radius-ppo"             # optional; default: the run's method label (radius-ppo)
     hyperparams = { n_steps = 256 } # optional SB3 keyword overrides
 
-Every run is a :class:`crop_marl.train.RunConfig`: its defaults, then ``[defaults]``, then the
+Every run is a :class:`crop_marl.rl.train.RunConfig`: its defaults, then ``[defaults]``, then the
 experiment's keys, then the method's (``hyperparams`` tables are merged key by key). Any RunConfig
 field except ``seed`` may be set at any of the three levels, except that ``env`` belongs to an
 experiment and ``observation``/``algo`` to a method. Every mistake is a :class:`SpecError` naming
@@ -41,7 +41,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from .train import ALGOS, RunConfig
+from ..rl.train import ALGOS, RunConfig
 
 TOP_KEYS = frozenset({"name", "description", "seeds", "defaults", "experiment", "method"})
 SHARED_KEYS = frozenset(
@@ -340,7 +340,7 @@ def _config(
     if values.get("stop") is False:
         values["stop"] = None
     elif values.get("stop") == "env":
-        from .registry import get_spec
+        from ..env.registry import get_spec
 
         values["stop"] = get_spec(values["env"]).threshold
     elif values.get("stop") is not None:

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .evaluate import sb3_policy
-from .heatmap import action_map, save_action_maps
-from .train import EvalTarget, RunConfig, evaluate_run, load_run, train
+from ..rl.evaluate import sb3_policy
+from ..rl.heatmap import action_map, save_action_maps
+from ..rl.train import EvalTarget, RunConfig, evaluate_run, load_run, train
 
 METHODS = (("radius", "Radius CROP"), ("full", "Full Observation"))
 SHIFT = "HoleyGridShift"

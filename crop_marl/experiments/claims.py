@@ -1,9 +1,9 @@
 """The paper's claims C1-C8 (DESIGN.md) as checks over measured runs.
 
-Each claim is a pure function of :class:`crop_marl.results.RunData` tables — what a sweep's run
-directories hold, or synthetic tables in tests — and gives a :class:`ClaimResult`: **held**, **not
-held**, or **not run** (its experiment or one of its methods has no finished run), with the
-measured numbers beside the paper's.
+Each claim is a pure function of :class:`crop_marl.experiments.results.RunData` tables — what a
+sweep's run directories hold, or synthetic tables in tests — and gives a :class:`ClaimResult`:
+**held**, **not held**, or **not run** (its experiment or one of its methods has no finished run),
+with the measured numbers beside the paper's.
 
 How each claim is made precise (the thresholds are the constants below):
 
