@@ -1,4 +1,4 @@
-"""crop_marl.report and crop_marl.results: reading run directories, statistics, the report.
+"""crop_marl.experiments.report and .results: reading run directories, statistics, the report.
 
 The report tests train four tiny runs (Full and Radius PPO, two seeds, 2k steps) once per module
 and then work only from their directories.
@@ -15,9 +15,11 @@ import numpy as np
 import pytest
 
 from crop_marl.cli import main
-from crop_marl.report import build_report
-from crop_marl.results import (
+from crop_marl.experiments.reference import PANEL_FILES, authors_curves, compare_final
+from crop_marl.experiments.report import build_report
+from crop_marl.experiments.results import (
     RunData,
+    clopper_pearson,
     held_curves,
     load_run,
     load_runs,
@@ -27,7 +29,7 @@ from crop_marl.results import (
     step_grid,
     t_critical,
 )
-from crop_marl.train import RunConfig, train
+from crop_marl.rl.train import RunConfig, train
 
 TINY = dict(
     env="HoleyGrid",
@@ -229,8 +231,8 @@ def test_rliable_statistics_when_it_is_installed(sweep_dir, monkeypatch):
     import sys
     import types
 
-    from crop_marl.report import rliable_section
-    from crop_marl.results import group
+    from crop_marl.experiments.report import rliable_section
+    from crop_marl.experiments.results import group
 
     calls = []
 
@@ -282,8 +284,6 @@ def test_report_without_claims_and_with_evaluations_a_policy_cannot_make(tmp_pat
 
 
 def test_clopper_pearson_known_values_and_errors():
-    from crop_marl.results import clopper_pearson
-
     assert clopper_pearson(4, 8) == pytest.approx((0.15701, 0.84299), abs=1e-5)
     assert clopper_pearson(0, 8) == pytest.approx((0.0, 0.36942), abs=1e-5)
     assert clopper_pearson(8, 8) == pytest.approx((0.63058, 1.0), abs=1e-5)
@@ -295,8 +295,6 @@ def test_clopper_pearson_known_values_and_errors():
 
 
 def test_authors_curves_cover_their_five_panels_with_our_method_names():
-    from crop_marl.reference import PANEL_FILES, authors_curves
-
     assert len(PANEL_FILES) == 5
     mazes7 = authors_curves("Mazes7", "validation")
     assert sorted(mazes7) == sorted(
@@ -312,8 +310,6 @@ def test_authors_curves_cover_their_five_panels_with_our_method_names():
 
 
 def test_compare_final_says_whether_the_authors_value_is_inside_our_interval():
-    from crop_marl.reference import compare_final
-
     # the authors' Mazes7 finals: FO-PPO 38.19, Radius 34.21
     found = compare_final(
         "Mazes7", "validation", {"full-ppo": [37.0, 39.0, 38.0], "radius-ppo": [20.0, 22.0]}
@@ -351,8 +347,8 @@ def test_report_compares_with_the_authors_and_another_protocol(sweep_dir, tmp_pa
 
 def test_real_rliable_draws_iqm_and_probability_of_improvement(sweep_dir, tmp_path):
     pytest.importorskip("rliable")
-    from crop_marl.report import rliable_section
-    from crop_marl.results import group
+    from crop_marl.experiments.report import rliable_section
+    from crop_marl.experiments.results import group
 
     runs, _ = load_runs(sweep_dir)
     lines = rliable_section(group(runs), tmp_path)
