@@ -201,3 +201,41 @@ def test_spec_refuses_unknown_protocol_values(tmp_path: Path) -> None:
     )
     with pytest.raises(SpecError, match="step_limit"):
         load_spec(spec)
+
+
+def test_ablation_specs_hold_every_arm_with_the_seeds_the_issue_asks_for() -> None:
+    def count(name: str) -> dict[str, int]:
+        runs = load_spec(SPECS / f"ablation_{name}.toml").runs()
+        counts: dict[str, int] = {}
+        for run in runs:
+            counts[run.experiment] = counts.get(run.experiment, 0) + 1
+        return counts
+
+    # (a) four observations: 32 seeds stopping at 40, 16 at 42, 16 on a fixed 150k budget
+    assert count("stop_rule") == {"stop40": 128, "stop42": 64, "fixed150k": 64}
+    stop_rule = {
+        r.experiment: r.config for r in load_spec(SPECS / "ablation_stop_rule.toml").runs()
+    }
+    assert (stop_rule["stop42"].stop, stop_rule["fixed150k"].stop) == (42.0, None)
+    assert stop_rule["fixed150k"].steps == 150_000
+    # (b) both step limits on Mazes7 and Mazes11, five PPO methods, 8 seeds
+    assert count("step_limit") == dict.fromkeys(
+        ["Mazes7-terminate", "Mazes7-truncate", "Mazes11-terminate", "Mazes11-truncate"], 40
+    )
+    # (c) three tie rules on HoleyGrid and Mazes7; (d) both pools, every method
+    assert set(count("object_ties").values()) == {8} and len(count("object_ties")) == 6
+    assert count("pool_diversity") == {"Mazes7": 48, "DistinctMazes7": 48}
+
+
+def test_experiment_seeds_override_the_spec_and_runs_stay_seed_major(tmp_path: Path) -> None:
+    spec = tmp_path / "s.toml"
+    spec.write_text(
+        'seeds = 2\n[[experiment]]\nenv = "HoleyGrid"\nname = "a"\nseeds = [0, 5]\n'
+        '[[experiment]]\nenv = "HoleyGrid"\nname = "b"\n[[method]]\nobservation = "full"\n'
+    )
+    runs = load_spec(spec).runs()
+    assert [(r.experiment, r.config.seed) for r in runs] == [("a", 0), ("b", 0), ("b", 1), ("a", 5)]
+    assert [r.config.seed for r in load_spec(spec).runs(seeds=1)] == [0, 0]  # --seeds overrides
+    spec.write_text(spec.read_text().replace("[0, 5]", "[1, 1]"))
+    with pytest.raises(SpecError, match="seeds"):
+        load_spec(spec)

@@ -356,3 +356,22 @@ def test_real_rliable_draws_iqm_and_probability_of_improvement(sweep_dir, tmp_pa
     assert any(line.strip().startswith("- P(X > full-ppo): radius-ppo 0.") for line in lines)
     for name in ("iqm_HoleyGrid.png", "improvement_HoleyGrid_validation.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+
+
+def test_arms_put_every_experiment_side_by_side(sweep_dir, tmp_path):
+    root = tmp_path / "runs"
+    shutil.copytree(sweep_dir / "HoleyGrid", root / "stop40")
+    shutil.copytree(sweep_dir / "HoleyGrid", root / "fixed")
+    out = tmp_path / "report"
+    assert (
+        main(["report", str(root), "--out", str(out), "--no-heatmaps", "--no-claims", "--arms"])
+        == 0
+    )
+    md = (out / "report.md").read_text()
+    assert "## The experiments side by side" in md
+    assert "| Method | fixed | stop40 |" in md  # no spec.json: alphabetical
+    assert "**HoleyGridShift**" in md
+    row = next(
+        line for line in md.splitlines() if line.startswith("| Radius CROP | ") and "(2)" in line
+    )
+    assert row.count("goal ") == 2 and row.count("(2)") == 2

@@ -329,7 +329,8 @@ def success_table(methods: dict[str, list[RunData]]) -> list[str]:
                 continue
             k, n = sum(v >= 0.5 for v in values), len(values)
             low, high = clopper_pearson(k, n)
-            cells.append(f"{k}/{n} [{low:.2f}, {high:.2f}]")
+            all8 = f"{(k / n) ** 8:.2f} [{low**8:.2f}, {high**8:.2f}]"
+            cells.append(f"{k}/{n} [{low:.2f}, {high:.2f}]; 8/8: {all8}")
         rows.append(f"| {label(m)} | " + " | ".join(cells) + " |")
     return rows
 
@@ -337,8 +338,52 @@ def success_table(methods: dict[str, list[RunData]]) -> list[str]:
 SUCCESS_INTRO = (
     "Seeds whose final evaluation reached the goal (holey grids: their one greedy episode; mazes: "
     "at least half of the 100 sampled episodes), with the exact Clopper–Pearson 95% interval of "
-    "the share of seeds that do."
+    "the share of seeds that do; *8/8*: how likely eight seeds all succeed at that share (the "
+    "paper ran eight), with the range the interval allows."
 )
+
+
+def arms_section(grouped: dict[str, dict[str, list[RunData]]], order: list[str]) -> list[str]:
+    """One table per panel that every experiment has (Validation and the shared evaluating envs):
+    each method's final return in each experiment — the arms of an ablation side by side."""
+    experiments = [e for e in order if e in grouped]
+    if len(experiments) < 2:
+        return []
+    shared = [
+        x
+        for x in eval_labels(grouped[experiments[0]])
+        if all(x in eval_labels(grouped[e]) for e in experiments[1:])
+    ]
+    methods = order_methods(sorted({m for e in experiments for m in grouped[e]}))
+    lines = [
+        "## The experiments side by side",
+        "",
+        "Final returns, mean ± 95% t-interval over seeds (seeds in brackets), and the seeds that "
+        "reached the goal at the last evaluation with their exact 95% interval.",
+        "",
+    ]
+    for panel in [VALIDATION, *shared]:
+        title = "Validation (each experiment's training env)" if panel == VALIDATION else panel
+        lines += [f"**{title}**", "", "| Method | " + " | ".join(experiments) + " |"]
+        lines.append("|---|" + "---|" * len(experiments))
+        for m in methods:
+            cells = []
+            for e in experiments:
+                runs = [r for r in grouped[e].get(m, []) if r.has(ret(panel))]
+                if not runs:
+                    cells.append("—")
+                    continue
+                cell = f"{_pm([r.final(ret(panel)) for r in runs])} ({len(runs)})"
+                wins = [r.final(f"{panel}/success") for r in runs if r.has(f"{panel}/success")]
+                wins = [w for w in wins if not math.isnan(w)]
+                if wins:
+                    k = sum(w >= 0.5 for w in wins)
+                    low, high = clopper_pearson(k, len(wins))
+                    cell += f"; goal {k}/{len(wins)} [{low:.2f}, {high:.2f}]"
+                cells.append(cell)
+            lines.append(f"| {label(m)} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
 
 
 def authors_table(
@@ -655,13 +700,15 @@ def build_report(
     claims: bool = True,
     compare: Sequence[str | Path] = (),
     analysis: str | Path | None = None,
+    arms: bool = False,
 ) -> Path:
     """Write the report of the runs under ``root`` into ``out`` (default ``root/report``).
 
     ``claims=False`` leaves out the paper's claims (for experiments that are not the paper's).
     ``compare`` names other sweep folders (e.g. the same sweep under another protocol) whose claim
     verdicts stand beside this one's. ``analysis`` is a Markdown file written by a person (what
-    the numbers mean), included after the claims as it is.
+    the numbers mean), included after the claims as it is. ``arms`` adds one table per shared
+    panel with every experiment side by side (an ablation's arms).
 
     Returns:
         The path of report.md.
@@ -708,6 +755,8 @@ def build_report(
         md += [*claims_table(results, others), ""]
     if analysis is not None:
         md += [Path(analysis).read_text(encoding="utf-8").rstrip(), ""]
+    if arms:
+        md += arms_section(grouped, _experiment_order(root, list(grouped)))
     notes: list[str] = []
     for experiment in _experiment_order(root, list(grouped)):
         methods = grouped[experiment]
@@ -821,6 +870,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         claims=not args.no_claims,
         compare=args.compare or (),
         analysis=args.analysis,
+        arms=args.arms,
     )
     console = Console()
     console.print(f"wrote {path}")
@@ -864,6 +914,11 @@ def add_parser(subparsers: Any) -> None:
         metavar="DIR",
         help="another sweep folder (e.g. the same sweep under the other protocol) whose claim "
         "verdicts stand beside this one's; repeatable",
+    )
+    p.add_argument(
+        "--arms",
+        action="store_true",
+        help="add tables with every experiment side by side (the arms of an ablation)",
     )
     p.add_argument(
         "--analysis",
