@@ -320,6 +320,9 @@ def test_compare_final_says_whether_the_authors_value_is_inside_our_interval():
     assert not by["radius-ppo"].inside
     one_seed = compare_final("Mazes7", "validation", {"full-ppo": [38.19]})
     assert not one_seed[0].inside  # no interval from one seed
+    # a zero-width interval still holds the authors' value within the ±0.5 of reading their plot
+    assert compare_final("Mazes7", "validation", {"full-ppo": [38.6, 38.6]})[0].inside
+    assert not compare_final("Mazes7", "validation", {"full-ppo": [38.8, 38.8]})[0].inside
 
 
 def test_report_compares_with_the_authors_and_another_protocol(sweep_dir, tmp_path):

@@ -83,6 +83,11 @@ def panels_with_curves() -> list[tuple[str, str]]:
     return list(PANEL_FILES)
 
 
+READING_ERROR = 0.5
+"""How far a digitized value may be from the authors' line (their README: about ±0.3 on solid and
+±0.5 on dashed lines), added to our interval when asking whether their value lies inside it."""
+
+
 @dataclass(frozen=True)
 class Comparison:
     """The authors' final value of one method on one panel beside ours.
@@ -104,8 +109,11 @@ class Comparison:
 
     @property
     def inside(self) -> bool:
-        """The authors' value lies in our 95% interval (False with fewer than 2 seeds)."""
-        return math.isfinite(self.half) and abs(self.authors - self.mean) <= self.half
+        """The authors' value lies in our 95% interval widened by the reading error (False with
+        fewer than 2 seeds: no interval)."""
+        return math.isfinite(self.half) and abs(self.authors - self.mean) <= (
+            self.half + READING_ERROR
+        )
 
 
 def compare_final(env: str, panel: str, finals: dict[str, list[float]]) -> list[Comparison]:

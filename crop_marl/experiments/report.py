@@ -425,7 +425,7 @@ def authors_summary(comparisons: list[Comparison]) -> list[str]:
         "## Against the authors' published curves",
         "",
         f"**{len(inside)} of {len(comparisons)}** final values of the authors' published curves "
-        "fall inside our 95% t-intervals over seeds"
+        "fall inside our 95% t-intervals over seeds (widened by the ±0.5 of reading their plots)"
         + (
             f" ({sum(c.inside for c in mazes)} of {len(mazes)} on the maze panels)."
             if mazes and len(mazes) != len(comparisons)
@@ -792,7 +792,8 @@ def build_report(
             comparisons += found
             md += [
                 "Against the authors' published curves: their final value beside ours; *Inside*: "
-                "theirs lies in our 95% t-interval over seeds.",
+                "theirs lies in our 95% t-interval over seeds, widened by the ±0.5 of reading "
+                "their plots.",
                 "",
                 *rows,
                 "",
