@@ -1,4 +1,4 @@
-"""The batched trainer (crop_marl.batched): run directories as SB3's, batches equal to single
+"""The batched trainer (crop_marl.rl.batched): run directories as SB3's, batches equal to single
 runs, early stops, budgets, resumption, A2C, multi-agent, refusals.
 
 Tiny budgets (PPO rollouts of 128 steps on 2 env copies); the distribution-level comparison with
@@ -17,9 +17,9 @@ import pytest
 import torch
 from stable_baselines3 import A2C, PPO
 
-from crop_marl.batched import batch_key, resolve_device, train_batch, unsupported
-from crop_marl.train import RunConfig, load_run, train
-from crop_marl.vec import make_vec_env
+from crop_marl.rl.batched import batch_key, resolve_device, train_batch, unsupported
+from crop_marl.rl.train import RunConfig, load_run, train
+from crop_marl.rl.vec import make_vec_env
 
 TINY = {"n_steps": 128, "batch_size": 64, "n_epochs": 2}  # 256 steps a rollout on 2 copies
 
@@ -325,7 +325,7 @@ def test_steps_to_40_distribution_matches_sb3(tmp_path: Path) -> None:
 
 def test_terminate_step_limit_is_not_bootstrapped(tmp_path: Path, monkeypatch) -> None:
     """With step_limit='terminate' no slot is ever bootstrapped; with 'truncate' some are."""
-    import crop_marl.batched as batched
+    import crop_marl.rl.batched as batched
 
     calls: list[int] = []
     real = batched.BatchTrainer._bootstrap

@@ -15,10 +15,10 @@ import pytest
 from stable_baselines3 import PPO
 
 from crop_marl.cli import main
-from crop_marl.results import read_metrics
-from crop_marl.sweep import RunLock, lock_path, plan_jobs, run_sweep
-from crop_marl.sweep_spec import SpecError, load_spec, parse_spec
-from crop_marl.train import is_finished
+from crop_marl.experiments.results import read_metrics
+from crop_marl.experiments.sweep import RunLock, lock_path, plan_jobs, run_sweep
+from crop_marl.experiments.sweep_spec import SpecError, load_spec, parse_spec
+from crop_marl.rl.train import is_finished
 
 SPEC = """
 seeds = 2
@@ -129,8 +129,9 @@ def test_an_unfinished_run_of_a_batch_is_redone_alone(tmp_path: Path) -> None:
 def test_sigkill_mid_batch_then_resume(tmp_path: Path) -> None:
     """A batch whose short run has finished and whose long run is still training is killed;
     the same command keeps the short run and redoes the long one."""
+    # one method: the only batch is the short run and the long one (budgets may differ in one)
     text = SPEC.replace("seeds = 2", "seeds = 1").replace(
-        'observation = "full"\n[[method]]\nobservation = "rad"\n', 'observation = "full"\n'
+        '[[method]]\nobservation = "full"\n[[method]]\nobservation = "rad"\n', ""
     )
     text += '\n[[experiment]]\nenv = "HoleyGrid"\nname = "long"\nsteps = 40960\n'
     spec = write(tmp_path / "s.toml", text)
@@ -141,7 +142,7 @@ def test_sigkill_mid_batch_then_resume(tmp_path: Path) -> None:
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     short = out / "HoleyGrid" / "HoleyGrid__radius-ppo__s0"
     long = out / "long" / "HoleyGrid__radius-ppo__s0"
-    deadline = time.monotonic() + 240
+    deadline = time.monotonic() + 600  # generous: the cores may be shared
     try:
         while time.monotonic() < deadline and proc.poll() is None:
             if is_finished(short) and (long / "metrics.csv").is_file():

@@ -1,4 +1,4 @@
-"""Stacked actor-critics and their PPO/A2C updates (crop_marl.stacked) against SB3's own.
+"""Stacked actor-critics and their PPO/A2C updates (crop_marl.rl.stacked) against SB3's own.
 
 Each test fills an SB3 rollout buffer with SB3's ``collect_rollouts`` on a real env, gives the
 same data and the same initial parameters to the stacked update, and compares the parameters
@@ -16,7 +16,7 @@ import torch
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.utils import obs_as_tensor
 
-from crop_marl.stacked import (
+from crop_marl.rl.stacked import (
     A2CSettings,
     PPOSettings,
     Rollout,
@@ -29,8 +29,8 @@ from crop_marl.stacked import (
     ppo_update,
     with_ones,
 )
-from crop_marl.train import use_fused_adam
-from crop_marl.vec import make_vec_env
+from crop_marl.rl.train import use_fused_adam
+from crop_marl.rl.vec import make_vec_env
 
 PERM_SEED = 123
 

@@ -1,10 +1,11 @@
 """Sweeps: every (experiment, method, seed) of a spec, in parallel, resumable at any moment.
 
-``crop-marl sweep SPEC --out DIR`` runs each run of the spec (:mod:`crop_marl.sweep_spec`) that is
-not finished yet into ``DIR/<experiment>/<run_name>``:
+``crop-marl sweep SPEC --out DIR`` runs each run of the spec
+(:mod:`crop_marl.experiments.sweep_spec`) that is not finished yet into
+``DIR/<experiment>/<run_name>``:
 
 - A run directory with ``done`` is never redone; one without is cleared and run from scratch
-  (:func:`crop_marl.train.train` does both), so a sweep can be stopped at any moment — Ctrl-C,
+  (:func:`crop_marl.rl.train.train` does both), so a sweep can be stopped at any moment — Ctrl-C,
   SIGKILL, a lost machine — and the same command resumes it.
 - Local backend (default): one worker process per run, at most ``--workers`` at a time (default:
   one per core), each with one torch thread. Workers come from a ``forkserver`` that has imported
@@ -15,9 +16,9 @@ not finished yet into ``DIR/<experiment>/<run_name>``:
 - A run that fails leaves ``error.txt`` (the traceback) in its directory; the others go on, the
   sweep ends with a summary and exit status 1, and the next invocation retries it.
 - ``trainer = "batched"`` runs (in the spec, or ``--trainer batched`` for all) are grouped into
-  batches of runs that can train together (:func:`crop_marl.batched.batch_key`), at most
+  batches of runs that can train together (:func:`crop_marl.rl.batched.batch_key`), at most
   ``--max-batch`` each and split so that every worker has one where there are enough runs; a
-  batch trains in one worker (:func:`crop_marl.batched.train_batch`), still one run directory per
+  batch trains in one worker (:func:`crop_marl.rl.batched.train_batch`), still one run directory per
   run. A batch that dies is redone as a whole, without the runs it had finished.
 - ``--backend ray``: the same runs as Ray tasks of one CPU each, on a local Ray instance or the
   cluster at ``--address``. Each task trains in a temporary folder on its node and sends the run
@@ -52,16 +53,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .argtypes import positive_float, positive_int
+from ..argtypes import positive_float, positive_int
 
 if TYPE_CHECKING:  # the CLI imports this module for every command: keep torch out of it
+    from ..rl.train import RunConfig
     from .sweep_spec import PlannedRun, SweepSpec
-    from .train import RunConfig
 
 BACKENDS = ("local", "ray")
-TRAINERS = ("sb3", "batched")  # crop_marl.train.TRAINERS, without importing torch for the CLI
-DEVICES = ("auto", "cpu", "cuda")  # crop_marl.batched.DEVICES, likewise
-AUTO_CUDA_RUNS = 16  # crop_marl.batched.AUTO_CUDA_RUNS, likewise
+TRAINERS = ("sb3", "batched")  # crop_marl.rl.train.TRAINERS, without importing torch for the CLI
+DEVICES = ("auto", "cpu", "cuda")  # crop_marl.rl.batched.DEVICES, likewise
+AUTO_CUDA_RUNS = 16  # crop_marl.rl.batched.AUTO_CUDA_RUNS, likewise
 ERROR_FILE = "error.txt"
 EXIT_FAILED = 1
 EXIT_ORPHANED = 70
@@ -163,7 +164,7 @@ class RunLock:
 
 
 def write_error(run_dir: Path, text: str) -> Path:
-    from .train import write_atomic
+    from ..rl.train import write_atomic
 
     run_dir.mkdir(parents=True, exist_ok=True)
     path = run_dir / ERROR_FILE
@@ -200,7 +201,7 @@ def _local_worker(config: RunConfig, run_dir: str, lock_file: str) -> None:
     if not lock.acquire():
         sys.exit(EXIT_BUSY)
     try:
-        from .train import train
+        from ..rl.train import train
 
         train(config, run_dir)
     except Exception:
@@ -222,8 +223,8 @@ def _batch_worker(
     if not mine:
         sys.exit(EXIT_BUSY)
     try:
-        from .batched import train_batch
-        from .train import is_finished
+        from ..rl.batched import train_batch
+        from ..rl.train import is_finished
 
         try:
             train_batch([configs[i] for i in mine], [run_dirs[i] for i in mine], device=device)
@@ -242,7 +243,7 @@ def _batch_outcome(
     run: PlannedRun, out: Path, exitcode: int | None, seconds: float, started: float
 ) -> Outcome:
     """What became of one run of a batch's worker (which exits once for all of them)."""
-    from .train import is_finished
+    from ..rl.train import is_finished
 
     run_dir = run.run_dir(out)
     error = run_dir / ERROR_FILE
@@ -260,7 +261,7 @@ def plan_jobs(
     runs: list[PlannedRun], workers: int = 1, max_batch: int = 8
 ) -> list[list[PlannedRun]]:
     """The sweep's units of work: one job per SB3 run; batched runs grouped by
-    :func:`crop_marl.batched.batch_key` into near-equal batches of at most ``max_batch``, split
+    :func:`crop_marl.rl.batched.batch_key` into near-equal batches of at most ``max_batch``, split
     further (largest first) while there are fewer jobs than ``workers``. Jobs come in the order
     of their first run."""
     if max_batch < 1:
@@ -269,7 +270,7 @@ def plan_jobs(
     groups: dict[Any, list[PlannedRun]] = {}
     for run in runs:
         if run.config.trainer == "batched":
-            from .batched import batch_key
+            from ..rl.batched import batch_key
 
             groups.setdefault(batch_key(run.config), []).append(run)
         else:
@@ -295,7 +296,12 @@ def _context(start: bool = False) -> Any:
         # imported once in the server; every worker forked from it starts without the ~4 s import
         # torch._dynamo is imported by the first Adam step (~1.3 s a run) unless preloaded here
         ctx.set_forkserver_preload(
-            ["crop_marl.sweep", "crop_marl.train", "crop_marl.batched", "torch._dynamo"]
+            [
+                "crop_marl.experiments.sweep",
+                "crop_marl.rl.train",
+                "crop_marl.rl.batched",
+                "torch._dynamo",
+            ]
         )
         if start:
             from multiprocessing import forkserver
@@ -306,7 +312,7 @@ def _context(start: bool = False) -> Any:
 
 
 def _local_outcome(run: PlannedRun, out: Path, exitcode: int | None, seconds: float) -> Outcome:
-    from .train import is_finished
+    from ..rl.train import is_finished
 
     run_dir = run.run_dir(out)
     if exitcode == 0 and is_finished(run_dir):
@@ -408,7 +414,7 @@ def _pack(folder: Path) -> bytes:
 
 def _ray_train(config: RunConfig) -> dict[str, Any]:
     """A Ray task: train in a temporary folder on this node, return the run directory packed."""
-    from .train import train
+    from ..rl.train import train
 
     tmp = Path(tempfile.mkdtemp(prefix="crop-marl-"))
     run_dir = tmp / config.run_name
@@ -427,8 +433,8 @@ def _ray_train(config: RunConfig) -> dict[str, Any]:
 def _ray_train_batch(configs: list[RunConfig], device: str) -> list[dict[str, Any]]:
     """A Ray task for a batch: train the runs together in a temporary folder on this node, return
     each run directory packed (and the batch's traceback in each run it did not finish)."""
-    from .batched import train_batch
-    from .train import is_finished
+    from ..rl.batched import train_batch
+    from ..rl.train import is_finished
 
     tmp = Path(tempfile.mkdtemp(prefix="crop-marl-"))
     run_dirs = [tmp / str(i) / c.run_name for i, c in enumerate(configs)]
@@ -565,7 +571,7 @@ def _ray_outcomes(
 
 def write_resolved_spec(out: Path, resolved: dict[str, Any]) -> Path:
     """``out/spec.json``; a previous one that differs is kept as ``spec.<time>.json``."""
-    from .train import write_atomic
+    from ..rl.train import write_atomic
 
     out.mkdir(parents=True, exist_ok=True)
     path = out / "spec.json"
@@ -588,7 +594,7 @@ def config_mismatch(run: PlannedRun, run_dir: Path) -> str | None:
         saved = json.loads((run_dir / "config.json").read_text())["config"]
     except (OSError, ValueError, KeyError):
         return "its config.json cannot be read"
-    from .train import RunConfig
+    from ..rl.train import RunConfig
 
     planned = json_roundtrip(run.config.to_json())
     saved = {**json_roundtrip(RunConfig().to_json()), **saved}  # fields added since it was saved
@@ -640,8 +646,8 @@ def run_sweep(
     elif backend == "local" and not dry_run:
         _context(start=True)  # before our own torch import below, which it then overlaps
 
+    from ..rl.train import is_finished
     from .sweep_spec import load_spec
-    from .train import is_finished
 
     console = console or Console(stderr=True, soft_wrap=True)  # whole lines in logs
     spec = spec if not isinstance(spec, (str, Path)) else load_spec(spec)
@@ -699,7 +705,7 @@ def override_trainer(runs: list[PlannedRun], trainer: str) -> None:
     Raises:
         ValueError: an unknown trainer, or a run it cannot train (naming the run).
     """
-    from .train import TRAINERS
+    from ..rl.train import TRAINERS
 
     if trainer not in TRAINERS:
         raise ValueError(f"trainer must be one of {', '.join(TRAINERS)}, got {trainer!r}")

@@ -34,13 +34,13 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
+from ..env.augment import Rad
+from ..env.crop import Composed, ObservationType, make_observation
+from ..env.engine import STEP_LIMITS
+from ..env.parallel_env import GridParallelEnv
+from ..env.registry import get_spec
 from . import schedules
-from .augment import Rad
-from .crop import Composed, ObservationType, make_observation
-from .engine import STEP_LIMITS
 from .evaluate import EvalResult, run_episodes, sb3_policy
-from .parallel_env import GridParallelEnv
-from .registry import get_spec
 from .vec import BACKENDS, make_vec_env
 
 ALGOS = ("ppo", "a2c")
@@ -122,12 +122,12 @@ class RunConfig:
             may be schedules (:mod:`crop_marl.schedules`).
         threads: torch threads (1 is fastest for these small networks).
         vec: vector-env backend, ``"supersuit"`` (the reference stack) or ``"native"`` (same
-            results, faster); see :func:`crop_marl.vec.make_vec_env`.
+            results, faster); see :func:`crop_marl.rl.vec.make_vec_env`.
         fast_torch: the same algorithm, about 25% faster (PPO): torch's fused Adam kernel and no
             argument checks in ``torch.distributions``; see :func:`use_fused_adam` and
             :func:`distribution_checks`.
         trainer: ``"sb3"`` (SB3's ``learn()``, the reference) or ``"batched"`` (the same PPO/A2C
-            for many runs in one process, :mod:`crop_marl.batched`; it always steps the native
+            for many runs in one process, :mod:`crop_marl.rl.batched`; it always steps the native
             vec env and ignores ``vec`` and ``fast_torch``).
     """
 

@@ -15,8 +15,8 @@ Keys of the JSON (stable; every rate in steps per second, CPU time):
 - ``obs_us.{full,radius,action,object,rad}``: µs per call of each observation function on a
   HoleyGrid full observation, agent cell given (as the envs call it).
 - ``vec.supersuit_path``, ``vec.native``, ``vec.dummy_gym``: slot-steps/s of
-  :func:`crop_marl.vec.make_vec_env` (4 copies of HoleyGrid, Full) with each backend, and of SB3's
-  ``DummyVecEnv`` over 4 Gymnasium views (with ``VecMonitor``).
+  :func:`crop_marl.rl.vec.make_vec_env` (4 copies of HoleyGrid, Full) with each backend, and of
+  SB3's ``DummyVecEnv`` over 4 Gymnasium views (with ``VecMonitor``).
 - ``train.ceiling.{obs}``, ``train.supersuit.{obs}``, ``train.native.{obs}``: PPO (SB3 defaults,
   MlpPolicy, 4 envs, 1 torch thread) timesteps/s on HoleyGrid, the ceiling being the same PPO on
   a do-nothing env with the same observation space in a ``DummyVecEnv``.
@@ -30,13 +30,13 @@ Keys of the JSON (stable; every rate in steps per second, CPU time):
   (HoleyGrid Full, 4 envs): int8 → float tensor, the policy's forward pass (sampling included)
   and a step of each vector env (the ceiling's do-nothing DummyVecEnv, each backend).
 - ``train_batched_speedup``, ``train_batched_speedup_32``: timesteps/s of the batched trainer
-  (:mod:`crop_marl.batched`) training 8 and 32 runs at once over SB3's PPO with the native vec
+  (:mod:`crop_marl.rl.batched`) training 8 and 32 runs at once over SB3's PPO with the native vec
   env and fast_torch (what ``crop-marl train --vec native`` runs), the same PPO settings and
   budget per run, HoleyGrid Radius; ``train_batched.steps_per_second.{sb3,1,8,32}`` the rates
   (the batched ones summed over the runs), ``train_batched.update_share.{1,8,32}`` the share of
   the batched trainer's CPU time in updates (the rest: rollouts), and
   ``train_batched.update_ms_per_minibatch.{1,8,32}`` one minibatch step of all runs.
-- ``eval_share.Mazes7``: share of a short :func:`crop_marl.train.train` run's wall time spent in
+- ``eval_share.Mazes7``: share of a short :func:`crop_marl.rl.train.train` run's wall time spent in
   evaluation (Radius, 100 stochastic episodes on Mazes7 and Maze7 every 8192 steps);
   ``eval_share.Mazes7_projected_200k``: the same costs projected to the protocol's 200k budget.
 - ``sweep_scaling``: time(1 worker) / time(2 workers) for the same small set of identical runs;
@@ -70,7 +70,7 @@ MULTI_ENV = "HoleyGrid_4a"
 VEC_COPIES = 4
 EVAL_ENV = "Mazes7"
 EVAL_BUDGET = 200_000
-BACKENDS = ("supersuit", "native")  # crop_marl.vec.BACKENDS, without importing SB3 for the CLI
+BACKENDS = ("supersuit", "native")  # crop_marl.rl.vec.BACKENDS, without importing SB3 for the CLI
 FAST = "native_fast_torch"  # the native vec env with RunConfig.fast_torch
 VEC_KEYS = {"supersuit": "supersuit_path", "native": "native"}
 
@@ -183,7 +183,7 @@ def _actions(n: int = 4096, seed: int = 0) -> list[int]:
 
 
 def _parallel_runner(env_name: str, obs: str, count_agents: bool = False) -> Callable[[int], int]:
-    from .parallel_env import GridParallelEnv
+    from ..env.parallel_env import GridParallelEnv
 
     env = GridParallelEnv(env_name, observation=obs)
     acts, k = _actions(), 0
@@ -205,7 +205,7 @@ def _parallel_runner(env_name: str, obs: str, count_agents: bool = False) -> Cal
 
 
 def _aec_runner(env_name: str, obs: str) -> Callable[[int], int]:
-    from .parallel_env import env as aec_env
+    from ..env.parallel_env import env as aec_env
 
     env = aec_env(env_name, observation=obs)
     acts, k = _actions(), 0
@@ -231,7 +231,7 @@ def _aec_runner(env_name: str, obs: str) -> Callable[[int], int]:
 
 
 def _gym_runner(env_name: str, obs: str) -> Callable[[int], int]:
-    from .gym_env import GridEnv
+    from ..env.gym_env import GridEnv
 
     env = GridEnv(env_name, observation=obs)
     acts, k = _actions(), 0
@@ -273,8 +273,8 @@ def _sampler(run: Callable[[int], int], seconds: float, chunk: int = 500) -> Cal
 
 def bench_obs(budget: Budget) -> dict[str, float]:
     """µs per call of each observation function, cycling over HoleyGrid's free cells."""
-    from .core import GridCore
-    from .grid import AGENT, free_cells
+    from ..env.core import GridCore
+    from ..env.grid import AGENT, free_cells
 
     samplers = {}
     for obs in OBS:
@@ -304,7 +304,7 @@ def bench_obs(budget: Budget) -> dict[str, float]:
 
 
 def _make_project_vec(env_options: dict[str, Any], backend: str, seed: int = 0) -> Any:
-    from .vec import make_vec_env
+    from ..rl.vec import make_vec_env
 
     return make_vec_env(env_options, VEC_COPIES, seed, backend=backend)
 
@@ -312,7 +312,7 @@ def _make_project_vec(env_options: dict[str, Any], backend: str, seed: int = 0) 
 def _dummy_gym(obs: str) -> Any:
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
-    from .gym_env import GridEnv
+    from ..env.gym_env import GridEnv
 
     return VecMonitor(DummyVecEnv([lambda: GridEnv("HoleyGrid", observation=obs)] * VEC_COPIES))
 
@@ -386,7 +386,7 @@ def bench_train(budget: Budget) -> dict[str, float]:
     """
     import torch
 
-    from .parallel_env import GridParallelEnv
+    from ..env.parallel_env import GridParallelEnv
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -441,7 +441,7 @@ class _TrainRun:
 def _train_sample(make_venv: Callable[[], Any], fast_torch: bool, budget: Budget) -> _TrainRun:
     from stable_baselines3 import PPO
 
-    from .train import fast_torch_learning
+    from ..rl.train import fast_torch_learning
 
     venv = make_venv()
     model = PPO("MlpPolicy", venv, seed=0, device="cpu", verbose=0, **budget.train_hyper)
@@ -472,7 +472,7 @@ def _train_profile(budget: Budget) -> dict[str, float]:
     from stable_baselines3 import PPO
     from stable_baselines3.common.utils import obs_as_tensor
 
-    from .parallel_env import GridParallelEnv
+    from ..env.parallel_env import GridParallelEnv
 
     options = {"env": "HoleyGrid", "observation": "full"}
     venvs = {b: _make_project_vec(options, b) for b in BACKENDS}
@@ -518,8 +518,8 @@ def _batched_sample(n_runs: int, budget: Budget) -> tuple[float, float, float]:
     trainer training ``n_runs`` seeds of HoleyGrid Radius, ``budget.train_steps`` each."""
     import torch
 
-    from .batched import BatchTrainer, make_run
-    from .train import RunConfig
+    from ..rl.batched import BatchTrainer, make_run
+    from ..rl.train import RunConfig
 
     runs = [
         make_run(
@@ -582,7 +582,7 @@ def bench_batched(budget: Budget) -> dict[str, float]:
 
 
 def bench_eval(budget: Budget) -> dict[str, float]:
-    from .train import RunConfig, train
+    from ..rl.train import RunConfig, train
 
     config = RunConfig(
         env=EVAL_ENV,
@@ -627,7 +627,7 @@ def _sweep_spec(budget: Budget, workers: int) -> Any:
 
 
 def bench_sweep(budget: Budget) -> dict[str, float]:
-    """Wall time of :func:`crop_marl.sweep.run_sweep` over the same runs with 1 and 2 workers."""
+    """Wall time of :func:`crop_marl.experiments.sweep.run_sweep`, same runs, 1 and 2 workers."""
     import io
 
     from rich.console import Console
@@ -688,7 +688,7 @@ def _cpu_model() -> str:
 
 
 def _meta(budget: Budget) -> dict[str, Any]:
-    from .train import versions
+    from ..rl.train import versions
 
     return {
         "mode": budget.mode,

@@ -4,20 +4,21 @@
 the command line) trains with this module instead of SB3's ``learn()``; :func:`train_batch` trains
 several such runs together. What the runs share is stepped as one batch:
 
-- **policies**: the S runs' networks are one :class:`~crop_marl.stacked.StackedActorCritic`,
-  updated by :func:`~crop_marl.stacked.ppo_update` / :func:`~crop_marl.stacked.a2c_update`
+- **policies**: the S runs' networks are one :class:`~crop_marl.rl.stacked.StackedActorCritic`,
+  updated by :func:`~crop_marl.rl.stacked.ppo_update` / :func:`~crop_marl.rl.stacked.a2c_update`
   (SB3's ``PPO.train()`` / ``A2C.train()``, tested against them), so a Python-level step costs
   about the same for 8 runs as for 1;
 - **environments**: each run keeps its own seeded native vec env
-  (:class:`~crop_marl.fastvec.NativeVecEnv` under TeamMonitor, what ``--vec native`` trains on);
+  (:class:`~crop_marl.rl.fastvec.NativeVecEnv` under TeamMonitor, what ``--vec native`` trains on);
   their observations, rewards and dones are gathered into arrays over runs × slots.
 
 Everything else of a run is SB3's own, on an SB3 model built per run exactly as
-:func:`crop_marl.train.train` builds it (same seed, so the same initial parameters): its
+:func:`crop_marl.rl.train.train` builds it (same seed, so the same initial parameters): its
 ``_setup_learn`` (first reset), its logger (TensorBoard), its episode-info buffer and log dumps,
 its schedules (learning rate and clip range are read from it before each update), and the same
-:class:`~crop_marl.train.ProtocolEval` callback driven through the hooks ``learn()`` calls, in the
-same order — so evaluations, early stops, metrics.csv rows and summaries come at the same steps.
+:class:`~crop_marl.rl.train.ProtocolEval` callback driven through the hooks ``learn()`` calls, in
+the same order — so evaluations, early stops, metrics.csv rows and summaries come at the same
+steps.
 At the end the trained parameters (and optimizer state) go back into that model, which saves the
 run's ``model.zip``: ``PPO.load`` / ``A2C.load`` read it like any other.
 
@@ -75,7 +76,7 @@ choice, not a measurement: this project's machines have no GPU; small batches st
 where SB3's per-step policy calls also run)."""
 
 LOG_INTERVAL = {"ppo": 1, "a2c": 100}
-"""SB3's ``learn()`` defaults (what :func:`crop_marl.train.train` calls it with)."""
+"""SB3's ``learn()`` defaults (what :func:`crop_marl.rl.train.train` calls it with)."""
 
 # hyperparams the batched trainer supports: key → what values (None: any value SB3 accepts)
 _NUMBER = "a number"
@@ -123,7 +124,7 @@ def unsupported(config: RunConfig) -> str | None:
 
     It trains SB3's ``MlpPolicy`` with PPO or A2C on a ``Discrete`` action space, with the
     hyperparams in ``_SUPPORTED`` given as plain numbers/booleans (``learning_rate`` and
-    ``ent_coef`` also as :mod:`crop_marl.schedules`); SB3 features it does not implement (gSDE,
+    ``ent_coef`` also as :mod:`crop_marl.rl.schedules`); SB3 features it does not implement (gSDE,
     value clipping, ``target_kl``, custom policies or buffers) are refused.
     """
     allowed = {**_SUPPORTED["common"], **_SUPPORTED.get(config.algo, {})}
@@ -163,7 +164,7 @@ def resolved_hyperparams(config: RunConfig) -> dict[str, Any]:
 
 def batch_key(config: RunConfig) -> tuple[Any, ...]:
     """What runs must share to train in one batch: equal keys can, others cannot."""
-    from .core import GridCore
+    from ..env.core import GridCore
 
     core = GridCore(**config.env_options())
     hp = resolved_hyperparams(config)
@@ -213,10 +214,10 @@ class BatchRun:
 def make_run(
     config: RunConfig, run_dir: Path | None = None, trainer_info: dict[str, Any] | None = None
 ) -> BatchRun:
-    """Build a run as :func:`crop_marl.train.train` would: its native vec env and SB3 model
+    """Build a run as :func:`crop_marl.rl.train.train` would: its native vec env and SB3 model
     (seeded: SB3's initial parameters; schedules resolved as there), the callback that sets
     scheduled attributes; with a ``run_dir``, cleared and given its config.json, TensorBoard
-    logger and :class:`~crop_marl.train.ProtocolEval`."""
+    logger and :class:`~crop_marl.rl.train.ProtocolEval`."""
     from stable_baselines3.common.callbacks import CallbackList
     from stable_baselines3.common.logger import configure
 
