@@ -36,9 +36,9 @@ pytestmark = pytest.mark.filterwarnings(
 
 
 def _render_env_fn(name, obs):
-    """render_test first builds a "human" env only to read metadata["render_modes"]; these envs
-    have no human mode (the constructor rejects it), so that probe gets a render-less env. Every
-    mode render_test then checks is one of the metadata's, passed through unchanged."""
+    """render_test builds an env for every mode of metadata["render_modes"]; "human" would open a
+    pygame window (tested in test_play.py with SDL's dummy driver), so here it gets a render-less
+    env, whose render() gives None as a human mode's does. The other modes pass unchanged."""
 
     def make(render_mode=None):
         mode = None if render_mode == "human" else render_mode
@@ -125,6 +125,9 @@ def test_gym_ids_are_every_one_agent_env():
     assert [f"crop_marl/{n}-v0" for n in one_agent] == crop_marl.GYM_IDS
     for n in one_agent:
         spec = gymnasium.spec(f"crop_marl/{n}-v0")
+        if n == "Mazes":  # a family: its limit follows its size, its threshold its pool
+            assert spec.max_episode_steps is None and spec.reward_threshold is None
+            continue
         assert spec.max_episode_steps == get_spec(n).max_steps
         assert spec.reward_threshold == pytest.approx(get_spec(n).optimal_return - 2)
     assert gymnasium.spec("crop_marl/HoleyGrid-v0").reward_threshold == 40
@@ -211,8 +214,8 @@ def test_gym_truncation_at_max_steps_and_info():
         assert rew == -1 and not term
         assert trunc == (t == 200)
     assert info["TimeLimit.truncated"] is True
-    # a shorter max_steps through gymnasium.make is the env's own limit
-    env = gymnasium.make("crop_marl/HoleyGrid-v0", max_steps=7)
+    # a shorter limit through gymnasium.make is Gymnasium's max_episode_steps alone
+    env = gymnasium.make("crop_marl/HoleyGrid-v0", max_episode_steps=7)
     env.reset(seed=0)
     ends = [env.step(UP)[3] for _ in range(7)]
     assert ends == [False] * 6 + [True]
@@ -547,7 +550,7 @@ def test_unknown_env_name_lists_known_names():
         ({"max_steps": 0}, r"max_steps must be an integer in \[1, 100000\], got 0"),
         ({"max_steps": -5}, r"max_steps .* got -5"),
         ({"random_start": "yes"}, r"random_start must be True or False, got 'yes'"),
-        ({"render_mode": "human"}, r"render_mode must be one of \['ansi', 'rgb_array'\].*'human'"),
+        ({"render_mode": "humane"}, r"render_mode must be one of \['ansi', 'rgb_array', 'human'\]"),
     ],
 )
 def test_invalid_options(options, pattern):
@@ -558,12 +561,15 @@ def test_invalid_options(options, pattern):
 @pytest.mark.filterwarnings("ignore:.*not in the possible render_modes")
 def test_invalid_gym_options():
     # (gymnasium.make itself turns "human" into rgb_array + its HumanRendering wrapper)
-    with pytest.raises(ValueError, match=r"render_mode .*'human'"):
-        crop_marl.GridEnv("HoleyGrid", render_mode="human")
+    with pytest.raises(ValueError, match=r"render_mode .*'bogus'"):
+        crop_marl.GridEnv("HoleyGrid", render_mode="bogus")
     with pytest.raises(ValueError, match=r"render_mode .*'bogus'"):
         gymnasium.make("crop_marl/HoleyGrid-v0", render_mode="bogus")
     with pytest.raises(ValueError, match=r"max_steps .* got 0"):
-        gymnasium.make("crop_marl/HoleyGrid-v0", max_steps=0)
+        crop_marl.GridEnv("HoleyGrid", max_steps=0)
+    # through gymnasium.make the one step limit is max_episode_steps: max_steps is refused
+    with pytest.raises(ValueError, match=r"max_steps=150: .* max_episode_steps=150"):
+        gymnasium.make("crop_marl/HoleyGrid-v0", max_steps=150)
 
 
 def test_too_many_agents_for_a_small_layout():
@@ -696,7 +702,8 @@ def test_rgb_array_shape_and_agent_colours():
     env.reset(seed=0)
     img = env.render()
     assert img.shape == (7 * 24, 9 * 24, 3) and img.dtype == np.uint8
-    centre = [tuple(img[r * 24 + 12, c * 24 + 12]) for r, c in env.core.world.positions]
+    # a corner of each agent's square (its index is drawn in the middle)
+    centre = [tuple(img[r * 24 + 5, c * 24 + 5]) for r, c in env.core.world.positions]
     assert len(set(centre)) == 4  # one colour per agent
     field = tuple(img[3 * 24 + 12, 5 * 24 + 12])
     wall = tuple(img[12, 12])
@@ -747,3 +754,118 @@ def test_coverage_rgb_tints_each_agent():
     assert tuple(img[far]) == tuple(plain[far])
     near = (3 * 24 + 12, 2 * 24 + 12)  # inside agent_1's window only
     assert tuple(img[near]) != tuple(plain[near])
+
+
+# ---------------------------------------------------------------- the global state
+
+
+@pytest.mark.parametrize("observation", ["full", "radius", "object"])
+def test_state_shows_the_grid_and_every_agent_on_its_own_plane(observation):
+    env = crop_marl.parallel_env("HoleyGrid_2a", observation=observation)
+    with pytest.raises(RuntimeError, match="before reset"):
+        env.state()
+    env.reset(seed=0)
+    state = env.state()
+    space = env.state_space
+    assert space is env.state_space and space.shape == (3, 7, 9) and space.dtype == np.int8
+    assert space.contains(state)
+    layout = get_spec("HoleyGrid_2a").layouts[0].grid
+    np.testing.assert_array_equal(state[0], layout)  # no agents drawn on plane 0
+    assert [tuple(map(int, np.argwhere(plane)[0])) for plane in state[1:]] == [(1, 1), (2, 1)]
+    assert state[1:].sum() == 2
+    # the same whatever the agents observe: the state is not an observation
+    other = crop_marl.parallel_env("HoleyGrid_2a", observation="action")
+    other.reset(seed=0)
+    np.testing.assert_array_equal(state, other.state())
+
+
+def test_state_follows_moves_and_clears_an_agents_plane_when_it_leaves():
+    env = crop_marl.parallel_env("HoleyGrid_2a")
+    env.reset(seed=0, options={"starts": [[1, 2], [3, 3]]})
+    env.step({"agent_0": RIGHT, "agent_1": UP})  # agent_0 into the hole at (1, 3)
+    state = env.state()
+    assert not state[1].any()  # agent_0 has left the grid
+    assert tuple(map(int, np.argwhere(state[2])[0])) == (2, 3)
+    assert env.state_space.contains(state)
+
+
+def test_aec_env_has_the_state_through_pettingzoos_conversion():
+    aec = crop_marl.env("HoleyGrid_4a")
+    aec.reset(seed=0)
+    assert aec.state().shape == aec.state_space.shape == (5, 7, 9)
+
+
+def test_pool_state_shows_the_drawn_maze():
+    env = crop_marl.parallel_env("Mazes7")
+    env.reset(seed=3)
+    np.testing.assert_array_equal(env.state()[0], env.core.layout.grid)
+
+
+# ---------------------------------------------------------------- one source of the step limit
+
+
+def _episode_end(env, action=LEFT):
+    """(steps, terminated, truncated, info) of an episode of one repeated action."""
+    env.reset(seed=0)
+    for t in range(1, 10_000):
+        _, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            return t, terminated, truncated, info
+    raise AssertionError("the episode never ended")
+
+
+@pytest.mark.parametrize(("limit", "expected"), [(None, 100), (150, 150), (7, 7)])
+def test_gymnasium_max_episode_steps_alone_sets_the_limit(limit, expected):
+    kwargs = {} if limit is None else {"max_episode_steps": limit}
+    env = gymnasium.make("crop_marl/HoleyGrid-v0", **kwargs)
+    assert env.spec.max_episode_steps == expected
+    t, terminated, truncated, info = _episode_end(env)
+    assert (t, terminated, truncated) == (expected, False, True)
+    assert info["TimeLimit.truncated"] is True
+
+
+@pytest.mark.parametrize("limit", [None, 150])
+def test_step_limit_terminate_through_gymnasium_make(limit):
+    kwargs = {} if limit is None else {"max_episode_steps": limit}
+    env = gymnasium.make("crop_marl/HoleyGrid-v0", step_limit="terminate", **kwargs)
+    t, terminated, truncated, info = _episode_end(env)
+    assert (t, terminated, truncated) == (limit or 100, True, False)
+    assert info["TimeLimit.truncated"] is False
+
+
+def test_made_env_steps_as_the_direct_env_with_that_limit():
+    made = gymnasium.make("crop_marl/Maze7-v0", max_episode_steps=12, observation="radius")
+    direct = crop_marl.GridEnv("Maze7", max_steps=12, observation="radius")
+    rng = np.random.default_rng(0)
+    for episode in range(3):
+        a, _ = made.reset(seed=episode)
+        b, _ = direct.reset(seed=episode)
+        np.testing.assert_array_equal(a, b)
+        done = False
+        while not done:
+            action = int(rng.integers(4))
+            got, want = made.step(action), direct.step(action)
+            np.testing.assert_array_equal(got[0], want[0])
+            assert got[1:] == want[1:]
+            done = got[2] or got[3]
+
+
+def test_a_goal_on_the_last_step_is_terminated_not_truncated_through_make():
+    env = gymnasium.make("crop_marl/HoleyGrid-v0", max_episode_steps=1)
+    env.reset(seed=0, options={"starts": [[1, 6]]})
+    _, reward, terminated, truncated, info = env.step(RIGHT)
+    assert (reward, terminated, truncated) == (49, True, False)
+    assert not info["TimeLimit.truncated"]
+
+
+def test_the_made_envs_spec_recreates_it_with_its_limit():
+    env = gymnasium.make("crop_marl/HoleyGrid-v0", max_episode_steps=9, step_limit="terminate")
+    again = gymnasium.make(env.spec)
+    assert _episode_end(again)[:3] == (9, True, False)
+
+
+def test_maze_family_limit_follows_the_size_and_max_episode_steps_overrides_it():
+    env = gymnasium.make("crop_marl/Mazes-v0", size=21, pool_size=3)
+    assert env.unwrapped.core.max_steps == 300 and env.spec.max_episode_steps is None
+    env = gymnasium.make("crop_marl/Mazes-v0", size=21, pool_size=3, max_episode_steps=40)
+    assert _episode_end(env)[:3] == (40, False, True)

@@ -1,16 +1,21 @@
-"""crop_marl.env.generate: the DFS and Wilson maze generators and the pools built from them."""
+"""crop_marl.env.generate: the maze generators, the pools built from them, and the Procgen-style
+maze family ``Mazes`` (any size, pool size, seed, generator; a fresh maze at every reset)."""
 
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
 from collections import deque
 
+import gymnasium
 import numpy as np
 import pytest
 
+import crop_marl
 from crop_marl.env.generate import dfs_maze, maze_pool, paper_maze, wilson_maze
 from crop_marl.env.grid import FIELD, GOAL, WALL, optimal_return, parse_layout, shortest_path
-from crop_marl.env.registry import get_spec
+from crop_marl.env.registry import declared_threshold, entry, get_spec, maze_max_steps
 
 POOLS = {7: "Mazes7", 9: "Mazes9", 11: "Mazes11", 13: "Mazes13", 15: "Mazes15"}
 DISTINCT = {7: "DistinctMazes7", 9: "DistinctMazes9", 11: "DistinctMazes11"}
@@ -205,3 +210,131 @@ def test_paper_generator_continues_one_legacy_stream():
             draws.append(maze)
     assert tuple(draws) == get_spec("Mazes11").layouts[:5]
     _check_perfect_maze(draws[0], 11)
+
+
+# --- the Procgen-style maze family, "Mazes" ----------------------------------------------------
+
+
+def test_maze_family_pool_is_the_generators_pool_for_its_arguments():
+    env = crop_marl.parallel_env(
+        "Mazes", size=21, pool_size=50, pool_seed=7, generator="wilson", distinct=True
+    )
+    layouts = env.core.layouts
+    assert layouts == maze_pool(21, 50, 7, "wilson", None, True)
+    assert len(set(layouts)) == 50 and env.core.spec.is_pool
+    _check_perfect_maze(layouts[0], 21)
+    obs, _ = env.reset(seed=0)
+    assert obs["agent_0"].shape == (21, 21)
+    assert env.core.max_steps == 300  # 100 · ⌈21² / 200⌉
+
+
+def test_maze_family_through_gymnasium_make_takes_the_same_arguments():
+    options = {"size": 9, "pool_size": 20, "pool_seed": 3, "generator": "dfs"}
+    made = gymnasium.make("crop_marl/Mazes-v0", **options)
+    par = crop_marl.parallel_env("Mazes", **options)
+    assert made.unwrapped.core.layouts == par.core.layouts == maze_pool(9, 20, 3, "dfs")
+    for seed in range(5):
+        made.reset(seed=seed)
+        par.reset(seed=seed)
+        assert made.unwrapped.core.layout is par.core.layout
+
+
+def test_maze_family_defaults_come_from_the_registry():
+    spec = get_spec("Mazes")
+    assert spec.layouts == maze_pool(7, 100, 0, "dfs") and spec.fresh is None
+    assert spec.max_steps == 100 and spec.family == "maze"
+
+
+@pytest.mark.parametrize("generator", ["dfs", "wilson", "paper"])
+def test_pool_size_0_draws_a_fresh_maze_from_the_envs_seeded_generator(generator):
+    env = crop_marl.parallel_env("Mazes", size=11, pool_size=0, generator=generator)
+    mazes = []
+    for seed in (0, 1, 2, 0):
+        env.reset(seed=seed)
+        mazes.append(env.core.layout)
+        _check_perfect_maze(env.core.layout, 11)
+    assert mazes[0] == mazes[3]  # the same seed, the same maze
+    assert len(set(mazes[:3])) == 3
+    # without a new seed every reset continues the generator: new mazes
+    again = {env.reset()[0]["agent_0"].tobytes() for _ in range(5)}
+    assert len(again) == 5
+    assert env.core.spec.is_pool and len(env.core._memos) <= 1  # memo kept for one maze only
+    with pytest.raises(ValueError, match="no fixed optimal return"):
+        _ = env.core.spec.threshold
+    with pytest.raises(ValueError, match="layout_index: Mazes draws a fresh maze"):
+        env.reset(seed=0, options={"layout_index": 0})
+
+
+def test_fresh_mazes_pass_pettingzoos_api_and_seed_tests():
+    from pettingzoo.test import parallel_api_test, parallel_seed_test
+
+    parallel_api_test(crop_marl.parallel_env("Mazes", size=9, pool_size=0), num_cycles=200)
+    parallel_seed_test(lambda: crop_marl.parallel_env("Mazes", size=9, pool_size=0))
+
+
+def test_two_agents_in_fresh_mazes():
+    env = crop_marl.parallel_env("Mazes", size=9, pool_size=0, n_agents=2)
+    obs, _ = env.reset(seed=0)
+    assert set(obs) == {"agent_0", "agent_1"} and env.state().shape == (3, 9, 9)
+
+
+@pytest.mark.parametrize(
+    ("options", "pattern"),
+    [
+        ({"size": 8}, r"maze size must be an odd integer >= 5, got 8"),
+        ({"pool_size": -1}, r"pool_size must be in \[0, 100000\], got -1"),
+        ({"pool_size": 2.5}, r"pool_size must be an integer >= 0, got 2.5"),
+        ({"pool_seed": "7"}, r"pool_seed must be an integer, got '7'"),
+        (
+            {"generator": "prim"},
+            r"generator must be one of \('paper', 'dfs', 'wilson'\), got 'prim'",
+        ),
+        ({"distinct": 1}, r"distinct must be True or False, got 1"),
+    ],
+)
+def test_bad_maze_family_options_name_the_option(options, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        crop_marl.parallel_env("Mazes", **options)
+
+
+def test_maze_options_belong_to_the_maze_family_only():
+    with pytest.raises(
+        ValueError, match=r"size: options of a maze family \(Mazes\), not of 'Maze7'"
+    ):
+        crop_marl.parallel_env("Maze7", size=9)
+
+
+@pytest.mark.parametrize("size", [7, 9, 11, 13, 15])
+def test_the_familys_step_limit_rule_gives_the_registrys_limits(size):
+    assert maze_max_steps(size) == get_spec(f"Mazes{size}").max_steps
+
+
+# --- pools are built lazily, never at import --------------------------------------------------
+
+
+def test_import_builds_no_pool_and_registers_declared_thresholds():
+    code = (
+        "import crop_marl, gymnasium\n"
+        "from crop_marl.env import generate\n"
+        "print(generate.maze_pool.cache_info().currsize)\n"
+        "print(gymnasium.spec('crop_marl/Mazes7-v0').reward_threshold)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout.split()
+    assert out == ["0", str(39.36 - 2)]
+
+
+@pytest.mark.parametrize("name", [*POOLS.values(), *DISTINCT.values()])
+def test_declared_optimal_returns_are_the_pools(name):
+    # the registry states each pool's mean optimal return so import need not build the pool
+    assert entry(name)["optimal_return"] == get_spec(name).optimal_return
+    assert declared_threshold(name) == get_spec(name).threshold
+
+
+def test_a_pool_is_generated_once_and_shared():
+    get_spec.cache_clear()
+    maze_pool.cache_clear()
+    first = crop_marl.parallel_env("Mazes11").core.layouts
+    second = crop_marl.parallel_env("Mazes11").core.layouts
+    assert first is second and maze_pool.cache_info().misses == 1

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from .crop import ObservationSpec, ObservationType, full_space, make_observation
 from .engine import BLOCKED_BY_AGENT, FELL_IN_HOLE, REACHED_GOAL, GridWorld
-from .grid import OTHER, Layout, extra_starts, free_cells, shortest_path
+from .grid import HOLE, OTHER, Layout, extra_starts, free_cells, shortest_path
 from .registry import EnvSpec, get_spec
 
 MAX_STEPS_LIMIT = 100_000
@@ -39,6 +39,13 @@ def _start_cells(layout: Layout) -> NDArray[np.int64]:
 @lru_cache(maxsize=64)
 def _features(layouts: tuple[Layout, ...]) -> frozenset[int]:
     return frozenset().union(*(layout.features for layout in layouts))
+
+
+def _state_space(shape: tuple[int, int], n_agents: int) -> Box:
+    """The space of :meth:`GridCore.state`: plane 0 cell codes up to Hole, agent planes 0/1."""
+    high = np.ones((1 + n_agents, *shape), dtype=np.int8)
+    high[0] = HOLE
+    return Box(np.zeros_like(high), high, dtype=np.int8)
 
 
 def _check_int(name: str, value: Any, low: int, high: int) -> int:
@@ -64,6 +71,8 @@ class GridCore:
         step_limit: what reaching ``max_steps`` is: ``"truncate"`` (default, Gymnasium's meaning)
             or ``"terminate"`` (the paper's code: the limit ends the episode as a termination, so
             trainers do not bootstrap there).
+        maze_options: a maze family's options (``Mazes``: size, pool_size, pool_seed, generator,
+            distinct), see :func:`crop_marl.env.registry.maze_family_spec`.
 
     Raises:
         ValueError: an unknown env, a bad option value (naming the option and what is allowed).
@@ -77,8 +86,14 @@ class GridCore:
         max_steps: int | None = None,
         random_start: bool = False,
         step_limit: str = "truncate",
+        maze_options: dict[str, Any] | None = None,
     ):
-        self.spec = env if isinstance(env, EnvSpec) else get_spec(str(env))
+        if isinstance(env, EnvSpec):
+            if maze_options:
+                raise ValueError(f"maze options {sorted(maze_options)} need a name, not a spec")
+            self.spec = env
+        else:
+            self.spec = get_spec(str(env), **(maze_options or {}))
         self.layouts = self.spec.layouts
         shape = self.layouts[0].shape
         capacity = len(_start_cells(self.layouts[0]))
@@ -95,6 +110,7 @@ class GridCore:
         self.observation: ObservationType = make_observation(observation).for_env(self.features)
         self.full_space: Box = full_space(shape)
         self.observation_space: Box = self.observation.space(self.full_space)
+        self.state_space: Box = _state_space(shape, self.n_agents)
         self.world = GridWorld(self.n_agents, self.max_steps, step_limit)
         self.step_limit = step_limit
         self.layout = self.layouts[0]
@@ -113,11 +129,7 @@ class GridCore:
             starts: (n_agents, 2) start cells, overriding the default and ``random_start``.
         """
         options = options or {}  # other keys are ignored, as PettingZoo's API test expects
-        if "layout_index" in options:
-            index = _check_int("layout_index", options["layout_index"], 0, len(self.layouts) - 1)
-        else:
-            index = int(rng.integers(len(self.layouts))) if len(self.layouts) > 1 else 0
-        self.layout = layout = self.layouts[index]
+        self.layout = layout = self._draw_layout(rng, options)
         if "starts" in options:
             starts = self._check_starts(layout, options["starts"])
         elif self.random_start:
@@ -126,6 +138,43 @@ class GridCore:
         else:
             starts = _starts(layout, self.n_agents)
         self.world.reset(layout, starts)
+
+    def _draw_layout(self, rng: np.random.Generator, options: dict[str, Any]) -> Layout:
+        fresh = self.spec.fresh
+        if fresh is not None:
+            if "layout_index" in options:
+                raise ValueError(
+                    f"layout_index: {self.spec.name} draws a fresh maze at every reset "
+                    "(pool_size=0), there is no pool to index"
+                )
+            self._memos.clear()  # every maze is new: the memo holds the current one only
+            return fresh.draw(rng)
+        if "layout_index" in options:
+            index = _check_int("layout_index", options["layout_index"], 0, len(self.layouts) - 1)
+        else:
+            index = int(rng.integers(len(self.layouts))) if len(self.layouts) > 1 else 0
+        return self.layouts[index]
+
+    def set_max_steps(self, max_steps: int) -> None:
+        """Change the step limit (what ``gymnasium.make``'s ``max_episode_steps`` does)."""
+        self.max_steps = self.world.max_steps = _check_int(
+            "max_steps", max_steps, 1, MAX_STEPS_LIMIT
+        )
+
+    def state(self) -> NDArray[np.int8]:
+        """The global state for centralised critics: (1 + n_agents, rows, cols) int8.
+
+        Plane 0 is the layout's static cell codes (0 Wall, 1 Field, 3 Goal, 4 Hole; no agents);
+        plane 1 + i is 1 on agent i's cell while it is on the grid and all 0 after it has left. So
+        the state shows every agent and which one is which, whatever the observation type.
+        """
+        world = self.world
+        state = np.zeros(self.state_space.shape, dtype=np.int8)
+        state[0] = world.base
+        for i, (r, c) in enumerate(world.positions):
+            if world.alive[i]:
+                state[1 + i, r, c] = 1
+        return state
 
     def _check_starts(self, layout: Layout, starts: Any) -> NDArray[np.int64]:
         arr = np.asarray(starts)

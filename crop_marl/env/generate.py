@@ -29,7 +29,8 @@ from .grid import FIELD, GOAL, WALL, Layout
 GENERATORS = ("paper", "dfs", "wilson")
 
 
-def _check_size(size: int) -> None:
+def check_size(size: int) -> None:
+    """Raises ValueError unless ``size`` is an odd integer >= 5."""
     if not isinstance(size, int) or size < 5 or size % 2 == 0:
         raise ValueError(f"maze size must be an odd integer >= 5, got {size!r}")
 
@@ -50,7 +51,7 @@ def _finish(grid: NDArray[np.int8], name: str) -> Layout:
 
 def dfs_maze(size: int, rng: np.random.Generator, name: str = "maze") -> Layout:
     """One maze carved by randomized depth-first search starting at the agent's cell."""
-    _check_size(size)
+    check_size(size)
     grid = np.full((size, size), WALL, dtype=np.int8)
     start = (size - 2, 1)
     grid[start] = FIELD
@@ -72,15 +73,18 @@ def dfs_maze(size: int, rng: np.random.Generator, name: str = "maze") -> Layout:
 _PAPER_STEPS = ((0, -2), (0, 2), (-2, 0), (2, 0))
 
 
-def paper_maze(size: int, rng: np.random.RandomState, name: str = "maze") -> Layout:
+def paper_maze(
+    size: int, rng: np.random.RandomState | np.random.Generator, name: str = "maze"
+) -> Layout:
     """One maze exactly as the paper's generator draws it from a legacy ``RandomState``.
 
     From the agent's cell, list the unvisited cells two steps away in the order left, right, up,
     down (inside the border), pick one with ``rng.choice`` over their indices 0–3, carve the wall
     between and continue from there; step back when none is left. ``rng`` advances exactly as in
-    the authors' code, so successive calls continue their stream.
+    the authors' code, so successive calls continue their stream. A ``numpy.random.Generator``
+    works too (its ``choice``: the same algorithm, other draws), for a fresh maze at each reset.
     """
-    _check_size(size)
+    check_size(size)
     grid = np.full((size, size), WALL, dtype=np.int8)
     start = (size - 2, 1)
     grid[start] = FIELD
@@ -104,7 +108,7 @@ def paper_maze(size: int, rng: np.random.RandomState, name: str = "maze") -> Lay
 
 def wilson_maze(size: int, rng: np.random.Generator, name: str = "maze") -> Layout:
     """One maze drawn uniformly from all spanning trees of the cell grid (Wilson's algorithm)."""
-    _check_size(size)
+    check_size(size)
     grid = np.full((size, size), WALL, dtype=np.int8)
     cells = [(r, c) for r in range(1, size - 1, 2) for c in range(1, size - 1, 2)]
     in_tree = {(size - 2, 1)}
@@ -128,6 +132,17 @@ def wilson_maze(size: int, rng: np.random.Generator, name: str = "maze") -> Layo
 
 
 _MAKERS = {"paper": paper_maze, "dfs": dfs_maze, "wilson": wilson_maze}
+
+
+def make_maze(generator: str, size: int, rng: np.random.Generator, name: str = "maze") -> Layout:
+    """One maze from the named generator, drawn from ``rng`` (a fresh maze at a reset).
+
+    Raises:
+        ValueError: an unknown generator or a bad size.
+    """
+    if generator not in _MAKERS:
+        raise ValueError(f"generator must be one of {GENERATORS}, got {generator!r}")
+    return _MAKERS[generator](size, rng, name)
 
 
 @lru_cache(maxsize=32)
@@ -155,7 +170,7 @@ def maze_pool(
         ValueError: bad arguments, or ``distinct`` asks for more mazes than the generator can
             find in 1000 draws per maze wanted (a 5×5 maze has only 4 spanning trees).
     """
-    _check_size(size)
+    check_size(size)
     if generator not in _MAKERS:
         raise ValueError(f"generator must be one of {GENERATORS}, got {generator!r}")
     if not isinstance(count, int) or count < 1:

@@ -5,9 +5,16 @@ import gymnasium, crop_marl
 env = gymnasium.make("crop_marl/Mazes7-v0", observation="radius")
 ```
 Arguments, observation, action, rewards and infos are those of the PettingZoo form
-(:mod:`crop_marl.env.parallel_env`) with one agent. The ids are registered with the env's step limit
-as ``max_episode_steps``; to raise it pass both: ``make(id, max_steps=150, max_episode_steps=150)``
-(Gymnasium's TimeLimit would otherwise cut the episode at the registered limit).
+(:mod:`crop_marl.env.parallel_env`) with one agent; ``crop_marl/Mazes-v0`` takes the maze family's
+``size``, ``pool_size``, ``pool_seed``, ``generator`` and ``distinct``.
+
+The step limit has one source: through ``gymnasium.make`` it is Gymnasium's ``max_episode_steps``
+(registered from the registry's limit; ``Mazes-v0`` has none registered, its limit follows the
+size). ``make(id, max_episode_steps=150)`` alone sets it: a registered wrapper,
+:class:`StepLimitFromTimeLimit`, hands the TimeLimit's value to the env, so ``step_limit`` and the
+``TimeLimit.truncated`` info keep their meaning at the new limit (``step_limit="terminate"``
+terminates there instead of truncating). The env's own ``max_steps`` is for direct construction
+(``GridEnv("HoleyGrid", max_steps=150)``); ``make`` refuses it.
 """
 
 from __future__ import annotations
@@ -16,14 +23,17 @@ from typing import Any
 
 import gymnasium
 import numpy as np
+from gymnasium.envs.registration import WrapperSpec
 from gymnasium.spaces import Discrete
+from gymnasium.utils import RecordConstructorArgs
+from gymnasium.wrappers import TimeLimit
 
 from . import registry
 from . import render as _render
 from .core import GridCore
 from .crop import ObservationSpec
 from .grid import GOAL_REWARD, HOLE_REWARD, STEP_REWARD
-from .parallel_env import RENDER_MODES
+from .parallel_env import HUMAN_TILE, RENDER_MODES, maze_options
 from .registry import EnvSpec
 
 NAMESPACE = "crop_marl"
@@ -43,21 +53,36 @@ class GridEnv(gymnasium.Env):
         random_start: bool = False,
         render_mode: str | None = None,
         step_limit: str = "truncate",
+        size: int | None = None,
+        pool_size: int | None = None,
+        pool_seed: int | None = None,
+        generator: str | None = None,
+        distinct: bool | None = None,
     ):
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(
                 f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}"
             )
-        self.core = GridCore(env, observation, 1, max_steps, random_start, step_limit)
+        mazes = maze_options(
+            size=size,
+            pool_size=pool_size,
+            pool_seed=pool_seed,
+            generator=generator,
+            distinct=distinct,
+        )
+        self.core = GridCore(env, observation, 1, max_steps, random_start, step_limit, mazes)
         self.render_mode = render_mode
         self.observation_space = self.core.observation_space
         self.action_space = Discrete(4)
         self._finished = True
+        self._window: Any = None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         self.core.reset(self.np_random, options)
         self._finished = False
+        if self.render_mode == "human":
+            self.render()
         return self.core.observe(0, self.np_random), {}
 
     def step(self, action: Any):
@@ -72,6 +97,8 @@ class GridEnv(gymnasium.Env):
         terminated = terms[0]
         self._finished = terminated or truncated
         obs = core.observe(0, self._np_random)  # set by reset(); the property costs ~4% here
+        if self.render_mode == "human":
+            self.render()
         return obs, rewards[0], terminated, truncated, core.info(0, terminated, truncated)
 
     def render(self) -> str | np.ndarray | None:
@@ -79,24 +106,80 @@ class GridEnv(gymnasium.Env):
             return _render.ansi(self.core.world)
         if self.render_mode == "rgb_array":
             return _render.rgb_array(self.core.world)
+        if self.render_mode == "human":
+            if self._window is None:
+                from .window import Window
+
+                self._window = Window(self.core.spec.name, self.metadata["render_fps"])
+            self._window.show(_render.rgb_array(self.core.world, HUMAN_TILE))
         return None
+
+    def close(self) -> None:
+        if self._window is not None:
+            self._window.close()
+            self._window = None
+
+
+def make_registered(env: str, **options: Any) -> GridEnv:
+    """The entry point of the registered ids: :class:`GridEnv`, refusing a second step limit.
+
+    Raises:
+        ValueError: ``max_steps`` given through ``gymnasium.make`` (its limit is
+            ``max_episode_steps``).
+    """
+    if "max_steps" in options:
+        raise ValueError(
+            f"max_steps={options['max_steps']!r}: through gymnasium.make the step limit is "
+            f"Gymnasium's max_episode_steps, e.g. gymnasium.make('{NAMESPACE}/{env}-v0', "
+            f"max_episode_steps={options['max_steps']!r})"
+        )
+    return GridEnv(env, **options)
+
+
+class StepLimitFromTimeLimit(gymnasium.Wrapper, RecordConstructorArgs):
+    """Makes the TimeLimit below it the env's step limit, so there is one source of the limit.
+
+    ``gymnasium.make`` puts it (registered as an additional wrapper) outside its TimeLimit. It
+    sets the env's own limit to the TimeLimit's ``max_episode_steps``, so the env ends the episode
+    at that step by its own rule (truncated, or terminated with ``step_limit="terminate"``, with
+    the ``TimeLimit.truncated`` info), and drops the TimeLimit's extra ``truncated`` flag on a step
+    that terminated, as the env's own limit does. Without a TimeLimit it changes nothing.
+    """
+
+    def __init__(self, env: gymnasium.Env):
+        RecordConstructorArgs.__init__(self)
+        gymnasium.Wrapper.__init__(self, env)
+        inner: Any = env
+        while isinstance(inner, gymnasium.Wrapper):
+            if isinstance(inner, TimeLimit):
+                self.unwrapped.core.set_max_steps(inner._max_episode_steps)
+                break
+            inner = inner.env
+
+    def step(self, action: Any):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated, truncated and not terminated, info
 
 
 def register_all() -> list[str]:
-    """Register ``crop_marl/<Name>-v0`` for every one-agent environment of the registry."""
+    """Register ``crop_marl/<Name>-v0`` for every one-agent environment of the registry.
+
+    Builds no pool: a pool's reward threshold comes from its registry entry's ``optimal_return``.
+    """
     ids = []
+    wrapper = WrapperSpec("StepLimitFromTimeLimit", f"{__name__}:StepLimitFromTimeLimit", kwargs={})
     for name in registry.names():
-        entry = registry.entry(name)
         if registry.entry_n_agents(name) != 1:
             continue
         env_id = f"{NAMESPACE}/{name}-v0"
         if env_id not in gymnasium.registry:
             gymnasium.register(
                 id=env_id,
-                entry_point="crop_marl.env.gym_env:GridEnv",
+                entry_point=f"{__name__}:make_registered",
                 kwargs={"env": name},
-                max_episode_steps=int(entry.get("max_steps", 100)),
-                reward_threshold=registry.threshold(name),
+                max_episode_steps=registry.declared_max_steps(name),
+                reward_threshold=registry.declared_threshold(name),
+                additional_wrappers=(wrapper,),
             )
         ids.append(env_id)
     return ids

@@ -21,7 +21,20 @@ obs, rewards, terminations, truncations, infos = env.step({a: 1 for a in env.age
 | `max_steps` | truncation limit | 100 (200 for 15×15 mazes) |
 | `random_start` | every agent starts on a random free cell at each reset | `False` |
 | `step_limit` | `"truncate"`, or `"terminate"` as the paper's code | `"truncate"` |
-| `render_mode` | `"ansi"` or `"rgb_array"` | `None` |
+| `render_mode` | `"ansi"`, `"rgb_array"`, `"human"` (pygame: `crop-marl[human]`) | `None` |
+
+`env="Mazes"` is a Procgen-style family of generated mazes with five more arguments:
+
+| argument | meaning | default |
+|---|---|---|
+| `size` | odd side length, >= 5 | 7 |
+| `pool_size` | mazes in the pool, one drawn at each reset; 0: a fresh maze at every reset | 100 |
+| `pool_seed` | seeds the pool (the same arguments give the same pool) | 0 |
+| `generator` | `"dfs"` (depth-first), `"wilson"` (uniform spanning trees), `"paper"` | `"dfs"` |
+| `distinct` | redraw duplicates, so the pool holds `pool_size` different mazes | `False` |
+
+Its step limit is 100 · ⌈size² / 200⌉ unless `max_steps` says otherwise. A fresh maze is drawn from
+the env's own generator, so `reset(seed=s)` gives the same maze every time.
 
 ## Observation
 
@@ -29,6 +42,14 @@ Per agent, the chosen observation of its *full observation*: the grid of cell co
 1 Field, 2 the agent itself, 3 Goal, 4 Hole, 5 another agent).
 Full: `Box(0, 5, (rows, cols), int8)`;
 each CROP has its own space (see `crop_marl.env.crop`).
+
+## State
+
+`state()` is the global state a centralised critic (MAPPO, QMIX) reads, the same whatever the agents
+observe: `state_space` is `Box(0, 4, (1 + n_agents, rows, cols), int8)`. Plane 0 holds the
+layout's cell codes without agents (0 Wall, 1 Field, 3 Goal, 4 Hole); plane 1 + i is 1 on
+`agent_i`'s cell while it is on the grid, all 0 once it has left. A plane per agent is what tells
+agents apart: the critic sees who stands where, not only that someone does.
 
 ## Action
 
@@ -46,7 +67,8 @@ agents). Reset options: `layout_index` (a pool's map) and `starts` (start cells)
 
 ## Version history
 
-- v0: first release.
+- v0: first release; `state()`, `render_mode="human"` and the `Mazes` family added without
+  changing any existing environment's dynamics or spaces.
 """
 
 from __future__ import annotations
@@ -66,8 +88,15 @@ from .core import GridCore
 from .crop import ObservationSpec
 from .registry import EnvSpec
 
-RENDER_MODES = ["ansi", "rgb_array"]
+RENDER_MODES = ["ansi", "rgb_array", "human"]
 VERSION = 0
+HUMAN_TILE = 48
+"""Pixels per cell in the ``"human"`` window (rgb_array keeps :data:`crop_marl.env.render.TILE`)."""
+
+
+def maze_options(**values: Any) -> dict[str, Any]:
+    """The maze-family options that were given (not None), for :class:`GridCore`."""
+    return {k: v for k, v in values.items() if v is not None}
 
 
 def env_id_name(name: str) -> str:
@@ -95,16 +124,43 @@ class GridParallelEnv(ParallelEnv, EzPickle):
         random_start: bool = False,
         render_mode: str | None = None,
         step_limit: str = "truncate",
+        size: int | None = None,
+        pool_size: int | None = None,
+        pool_seed: int | None = None,
+        generator: str | None = None,
+        distinct: bool | None = None,
     ):
         EzPickle.__init__(
-            self, env, observation, n_agents, max_steps, random_start, render_mode, step_limit
+            self,
+            env,
+            observation,
+            n_agents,
+            max_steps,
+            random_start,
+            render_mode,
+            step_limit,
+            size,
+            pool_size,
+            pool_seed,
+            generator,
+            distinct,
         )
         if render_mode is not None and render_mode not in RENDER_MODES:
             raise ValueError(
                 f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}"
             )
-        self.core = core = GridCore(env, observation, n_agents, max_steps, random_start, step_limit)
+        mazes = maze_options(
+            size=size,
+            pool_size=pool_size,
+            pool_seed=pool_seed,
+            generator=generator,
+            distinct=distinct,
+        )
+        self.core = core = GridCore(
+            env, observation, n_agents, max_steps, random_start, step_limit, mazes
+        )
         self.render_mode = render_mode
+        self._window: Any = None
         self.metadata = {**self.metadata, "name": env_id_name(core.spec.name)}
         self.possible_agents = [f"agent_{i}" for i in range(core.n_agents)]
         self.agents: list[str] = []
@@ -116,6 +172,18 @@ class GridParallelEnv(ParallelEnv, EzPickle):
     @property
     def spec(self) -> EnvSpec:
         return self.core.spec
+
+    @property
+    def state_space(self) -> Box:
+        """The space of :meth:`state` (see the module docstring)."""
+        return self.core.state_space
+
+    def state(self) -> np.ndarray:
+        """The global state: (1 + n_agents, rows, cols) int8, the layout's codes then one plane
+        per agent marking its cell (see the module docstring)."""
+        if self._np_random is None:
+            raise RuntimeError("state() called before reset(): call reset() first")
+        return self.core.state()
 
     def observation_space(self, agent: str) -> Box:
         return self._obs_space
@@ -132,6 +200,8 @@ class GridParallelEnv(ParallelEnv, EzPickle):
         self.agents = self.possible_agents[:]
         observe, rng = self.core.observe, self._np_random
         obs = {a: observe(i, rng) for i, a in enumerate(self.agents)}
+        if self.render_mode == "human":
+            self.render()
         return obs, {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, Any]):
@@ -160,17 +230,30 @@ class GridParallelEnv(ParallelEnv, EzPickle):
             trunc[agent] = truncated and not terms[i]
             infos[agent] = core.info(i, terms[i], trunc[agent])
         self.agents = [a for a in acting if not (term[a] or trunc[a])]
+        if self.render_mode == "human":
+            self.render()
         return obs, rew, term, trunc, infos
 
     def render(self) -> str | np.ndarray | None:
+        """``"ansi"``: the map as text; ``"rgb_array"``: (rows·24, cols·24, 3) uint8 with each
+        agent's index drawn when there are several; ``"human"``: the same in a pygame window."""
         if self.render_mode is None:
             return None
         if self.render_mode == "ansi":
             return _render.ansi(self.core.world)
+        if self.render_mode == "human":
+            if self._window is None:
+                from .window import Window
+
+                self._window = Window(self.metadata["name"], self.metadata["render_fps"])
+            self._window.show(_render.rgb_array(self.core.world, HUMAN_TILE))
+            return None
         return _render.rgb_array(self.core.world)
 
     def close(self) -> None:
-        pass
+        if self._window is not None:
+            self._window.close()
+            self._window = None
 
     def __repr__(self) -> str:
         return (
@@ -184,7 +267,12 @@ def parallel_env(env: str | EnvSpec = "HoleyGrid", **options: Any) -> GridParall
     """The Parallel environment ``env`` (a registered name or a layout file path).
 
     Options: ``observation``, ``n_agents``, ``max_steps``, ``random_start``, ``render_mode``,
-    ``step_limit``.
+    ``step_limit``; for ``"Mazes"`` also ``size``, ``pool_size``, ``pool_seed``, ``generator`` and
+    ``distinct`` (see the module docstring).
+
+    Example::
+
+        env = parallel_env("Mazes", size=21, pool_size=500, pool_seed=7, generator="wilson")
     """
     return GridParallelEnv(env, **options)
 

@@ -33,6 +33,27 @@ _PALETTE = np.zeros((6, 3), dtype=np.uint8)
 for _code, _colour in CELL_COLOURS.items():
     _PALETTE[_code] = _colour
 
+# Digits 0-9 as 3x5 bitmaps (rows top to bottom, "1" lit): agent ids drawn without a font library.
+_DIGITS = np.array(
+    [
+        [[int(ch) for ch in row] for row in glyph.split()]
+        for glyph in (
+            "111 101 101 101 111",
+            "010 110 010 010 111",
+            "111 001 111 100 111",
+            "111 001 111 001 111",
+            "101 101 111 001 001",
+            "111 100 111 001 111",
+            "111 100 111 101 111",
+            "111 001 010 010 010",
+            "111 101 111 101 111",
+            "111 101 111 001 111",
+        )
+    ],
+    dtype=bool,
+)
+ID_COLOUR = (255, 255, 255)
+
 
 def ansi(world: GridWorld) -> str:
     """The map as text: ``#`` wall, ``H`` hole, ``G`` goal, agents as their index (``A`` alone)."""
@@ -51,12 +72,32 @@ def _tiles(grid: NDArray[np.int8], tile: int) -> NDArray[np.uint8]:
     return img
 
 
-def _draw_agent(img: NDArray[np.uint8], cell: tuple[int, int], i: int, tile: int) -> None:
+def _draw_agent(
+    img: NDArray[np.uint8], cell: tuple[int, int], i: int, tile: int, label: bool = False
+) -> None:
     r, c = cell
     m = max(2, tile // 5)
     img[r * tile + m : (r + 1) * tile - m, c * tile + m : (c + 1) * tile - m] = AGENT_COLOURS[
         i % len(AGENT_COLOURS)
     ]
+    if label:
+        _draw_number(img, i, r * tile + tile // 2, c * tile + tile // 2, tile - 2 * m)
+
+
+def _draw_number(img: NDArray[np.uint8], n: int, row: int, col: int, room: int) -> None:
+    """Draw ``n`` centred on (row, col) in pixels, as large as fits in ``room`` pixels (none if
+    even one pixel a stroke does not fit)."""
+    digits = [int(d) for d in str(n)]
+    width = 4 * len(digits) - 1  # 3 columns a digit, 1 between
+    scale = min(room // width, room // 5)
+    if scale < 1:
+        return
+    glyphs = np.zeros((5, width), dtype=bool)
+    for k, d in enumerate(digits):
+        glyphs[:, 4 * k : 4 * k + 3] = _DIGITS[d]
+    mask = glyphs.repeat(scale, 0).repeat(scale, 1)
+    top, left = row - mask.shape[0] // 2, col - mask.shape[1] // 2
+    img[top : top + mask.shape[0], left : left + mask.shape[1]][mask] = ID_COLOUR
 
 
 def layout_rgb(layout: Layout, tile: int = TILE, starts: bool = True) -> NDArray[np.uint8]:
@@ -68,13 +109,25 @@ def layout_rgb(layout: Layout, tile: int = TILE, starts: bool = True) -> NDArray
     return img
 
 
-def rgb_array(world: GridWorld, tile: int = TILE) -> NDArray[np.uint8]:
-    """(rows·tile, cols·tile, 3) uint8 picture of the current state; each agent its own colour."""
-    img = _tiles(world.base, tile)
-    for i, cell in enumerate(world.positions):
-        if world.alive[i]:
-            _draw_agent(img, cell, i, tile)
+def frame(
+    base: NDArray[np.int8],
+    positions: Sequence[tuple[int, int]],
+    alive: Sequence[bool],
+    tile: int = TILE,
+) -> NDArray[np.uint8]:
+    """(rows·tile, cols·tile, 3) uint8 picture of a state: the static grid ``base`` and the agents
+    on the grid, each in its own colour, with its index drawn when there are several."""
+    img = _tiles(base, tile)
+    label = len(positions) > 1
+    for i, cell in enumerate(positions):
+        if alive[i]:
+            _draw_agent(img, cell, i, tile, label)
     return img
+
+
+def rgb_array(world: GridWorld, tile: int = TILE) -> NDArray[np.uint8]:
+    """(rows·tile, cols·tile, 3) uint8 picture of the current state (see :func:`frame`)."""
+    return frame(world.base, world.positions, world.alive, tile)
 
 
 def coverage(
