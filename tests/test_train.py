@@ -26,11 +26,11 @@ from crop_marl.rl.train import (
     RunConfig,
     distribution_checks,
     evaluate_run,
+    fast_torch_kwargs,
     fast_torch_learning,
     is_finished,
     load_run,
     train,
-    use_fused_adam,
 )
 from crop_marl.rl.vec import make_vec_env
 
@@ -377,11 +377,28 @@ def test_eval_target_parsing() -> None:
 # --- fast_torch: the same algorithm, faster ----------------------------------------------------
 
 
-def _ppo_parameters_after(updates: int, fast_torch: bool) -> torch.Tensor:
+def _ppo_parameters_after(
+    updates: int, fast_torch: bool, optimizer: str = "policy_kwargs"
+) -> torch.Tensor:
+    """PPO's parameters after ``updates`` updates; ``optimizer`` says how a fused Adam is made:
+    ``policy_kwargs`` (what train() does), ``rebuilt`` (replaced after construction, as this
+    project did before) or ``fused_only`` (``optimizer_kwargs=dict(fused=True)`` alone)."""
     venv = make_vec_env({"env": "HoleyGrid", "observation": "radius"}, 2, seed=0, backend="native")
-    model = PPO("MlpPolicy", venv, seed=0, device="cpu", n_steps=64, batch_size=32)
+    hyper: dict = {"n_steps": 64, "batch_size": 32}
+    if optimizer == "policy_kwargs":
+        hyper = fast_torch_kwargs("ppo", fast_torch, hyper)
+    elif optimizer == "fused_only":
+        hyper["policy_kwargs"] = {"optimizer_kwargs": {"fused": True}}
+    model = PPO("MlpPolicy", venv, seed=0, device="cpu", **hyper)
+    if optimizer == "rebuilt":
+        settings = {k: v for k, v in model.policy.optimizer.defaults.items() if k != "foreach"}
+        model.policy.optimizer = torch.optim.Adam(
+            model.policy.parameters(), **{**settings, "fused": True}
+        )
     with fast_torch_learning(model, fast_torch):  # what train() runs
-        assert bool(model.policy.optimizer.defaults.get("fused")) is fast_torch
+        assert bool(model.policy.optimizer.defaults.get("fused")) is (
+            fast_torch or optimizer != "policy_kwargs"
+        )
         model.learn(total_timesteps=updates * 128)
     return torch.nn.utils.parameters_to_vector(model.policy.parameters()).detach()
 
@@ -395,20 +412,36 @@ def test_fast_torch_trains_the_same_parameters_to_float_rounding() -> None:
     assert torch.allclose(reference, fast, rtol=0, atol=1e-5)
 
 
-def test_fused_adam_keeps_every_setting_and_leaves_other_optimizers() -> None:
+def test_sb3_building_fused_adam_equals_rebuilding_it_but_only_with_sb3s_eps() -> None:
+    built = _ppo_parameters_after(4, fast_torch=True)
+    # the optimizer SB3 builds from policy_kwargs is the one this project rebuilt before: the
+    # same parameters bit for bit
+    assert torch.equal(built, _ppo_parameters_after(4, fast_torch=True, optimizer="rebuilt"))
+    # optimizer_kwargs=dict(fused=True) alone drops the eps = 1e-5 SB3 sets only without any
+    # optimizer_kwargs: torch's 1e-8 then gives other updates
+    fused_only = _ppo_parameters_after(4, fast_torch=True, optimizer="fused_only")
+    assert not torch.allclose(built, fused_only, rtol=0, atol=1e-4)
+
+
+def test_fast_torch_kwargs_set_fused_adam_for_ppo_only_and_keep_a_runs_own_optimizer() -> None:
     venv = make_vec_env({"env": "HoleyGrid", "observation": "full"}, 2, seed=0)
-    ppo = PPO("MlpPolicy", venv, seed=0, device="cpu", learning_rate=1e-3)
-    before = dict(ppo.policy.optimizer.defaults)
-    assert use_fused_adam(ppo.policy)
-    after = ppo.policy.optimizer.defaults
-    assert after["fused"] is True and after["eps"] == 1e-5 == before["eps"]
-    assert {k: v for k, v in after.items() if k not in ("fused", "foreach")} == {
-        k: v for k, v in before.items() if k not in ("fused", "foreach")
+    hyper = fast_torch_kwargs(
+        "ppo", True, {"learning_rate": 1e-3, "policy_kwargs": {"net_arch": [8]}}
+    )
+    ppo = PPO("MlpPolicy", venv, seed=0, device="cpu", **hyper)
+    settings = ppo.policy.optimizer.defaults
+    assert settings["fused"] is True and settings["eps"] == 1e-5 and settings["lr"] == 1e-3
+    assert ppo.policy.net_arch == [8]  # the run's other policy_kwargs stay
+    default = PPO("MlpPolicy", venv, seed=0, device="cpu", learning_rate=1e-3)
+    assert {k: v for k, v in settings.items() if k not in ("fused", "foreach")} == {
+        k: v for k, v in default.policy.optimizer.defaults.items() if k not in ("fused", "foreach")
     }
-    assert not use_fused_adam(ppo.policy)  # already fused
-    a2c = A2C("MlpPolicy", venv, seed=0, device="cpu")
-    rmsprop = a2c.policy.optimizer
-    assert not use_fused_adam(a2c.policy) and a2c.policy.optimizer is rmsprop
+    assert fast_torch_kwargs("ppo", False, {"n_steps": 8}) == {"n_steps": 8}
+    assert fast_torch_kwargs("a2c", True, {}) == {}  # RMSprop has no fused kernel
+    own = {"policy_kwargs": {"optimizer_kwargs": {"eps": 1e-3}}}
+    assert fast_torch_kwargs("ppo", True, own) == own
+    a2c = A2C("MlpPolicy", venv, seed=0, device="cpu", **fast_torch_kwargs("a2c", True, {}))
+    assert type(a2c.policy.optimizer) is torch.optim.RMSprop
 
 
 def test_distribution_checks_are_restored_and_a_diverged_run_still_fails() -> None:

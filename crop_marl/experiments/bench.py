@@ -433,10 +433,11 @@ class _TrainRun:
 def _train_sample(make_venv: Callable[[], Any], fast_torch: bool, budget: Budget) -> _TrainRun:
     from stable_baselines3 import PPO
 
-    from ..rl.train import fast_torch_learning
+    from ..rl.train import fast_torch_kwargs, fast_torch_learning
 
     venv = make_venv()
-    model = PPO("MlpPolicy", venv, seed=0, device="cpu", verbose=0, **budget.train_hyper)
+    hyper = fast_torch_kwargs("ppo", fast_torch, budget.train_hyper)
+    model = PPO("MlpPolicy", venv, seed=0, device="cpu", verbose=0, **hyper)
     collect = model.collect_rollouts
     rollout = 0.0
 

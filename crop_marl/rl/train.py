@@ -40,7 +40,7 @@ from ..env.engine import STEP_LIMITS
 from ..env.parallel_env import GridParallelEnv
 from ..env.registry import get_spec
 from . import schedules
-from .evaluate import EvalResult, run_episodes, sb3_policy
+from .evaluate import EvalResult, Recorder, run_episodes, sb3_policy
 from .vec import BACKENDS, make_vec_env
 
 ALGOS = ("ppo", "a2c")
@@ -123,7 +123,7 @@ class RunConfig:
         vec: vector-env backend, ``"supersuit"`` (the reference stack) or ``"native"`` (same
             results, faster); see :func:`crop_marl.rl.vec.make_vec_env`.
         fast_torch: the same algorithm, about 25% faster (PPO): torch's fused Adam kernel and no
-            argument checks in ``torch.distributions``; see :func:`use_fused_adam` and
+            argument checks in ``torch.distributions``; see :func:`fast_torch_kwargs` and
             :func:`distribution_checks`.
     """
 
@@ -257,25 +257,26 @@ def _algo_parameters(algo: str) -> set[str]:
     }
 
 
-def use_fused_adam(policy: Any) -> bool:
-    """Rebuild ``policy.optimizer`` with torch's fused kernel if it is a fresh Adam; say if it did.
+FUSED_ADAM = {"eps": 1e-5, "fused": True}
+"""PPO's optimizer settings under fast_torch: SB3's own Adam eps (it sets 1e-5 only when given no
+optimizer_kwargs at all, so it must be spelled here) and torch's fused kernel."""
 
-    Fused Adam is the same update as torch's default per-tensor loop, done in one kernel; with the
-    tiny networks here that loop's per-tensor dispatch is a large share of a PPO update. The new
-    optimizer takes every setting of the old one (SB3's eps = 1e-5 included), so it must be called
-    before the first step. A2C's RMSprop has no fused kernel (its ``foreach`` variant measured no
-    faster), so A2C keeps its optimizer.
+
+def fast_torch_kwargs(algo: str, enabled: bool, kwargs: dict[str, Any]) -> dict[str, Any]:
+    """The SB3 keyword arguments ``kwargs`` with fast_torch's optimizer, built by SB3 itself.
+
+    Fused Adam is the same update as torch's default per-tensor loop, done in one kernel; with
+    the tiny networks here that loop's per-tensor dispatch is a large share of a PPO update. It
+    goes in as ``policy_kwargs=dict(optimizer_kwargs=FUSED_ADAM)``, so the policy is built with it
+    (tests/test_train.py checks the parameters after training against torch's default Adam and
+    against rebuilding the optimizer after construction). A2C's RMSprop has no fused kernel (its
+    ``foreach`` variant measured no faster), and a run that sets its own optimizer keeps it.
     """
-    import torch
-
-    optimizer = policy.optimizer
-    if type(optimizer) is not torch.optim.Adam or optimizer.defaults.get("fused"):
-        return False
-    if optimizer.state or optimizer.defaults.get("differentiable"):
-        return False
-    settings = {k: v for k, v in optimizer.defaults.items() if k != "foreach"}
-    policy.optimizer = torch.optim.Adam(policy.parameters(), **{**settings, "fused": True})
-    return True
+    policy_kwargs = dict(kwargs.get("policy_kwargs") or {})
+    own = "optimizer_class" in policy_kwargs or "optimizer_kwargs" in policy_kwargs
+    if not enabled or algo != "ppo" or own:
+        return kwargs
+    return {**kwargs, "policy_kwargs": {**policy_kwargs, "optimizer_kwargs": dict(FUSED_ADAM)}}
 
 
 @contextlib.contextmanager
@@ -298,10 +299,8 @@ def distribution_checks(enabled: bool) -> Iterator[None]:
 
 @contextlib.contextmanager
 def fast_torch_learning(model: Any, enabled: bool) -> Iterator[None]:
-    """What ``RunConfig.fast_torch`` does around ``model.learn()``: fused Adam (call this before
-    the first update) and no distribution checks when ``enabled``; SB3's defaults otherwise."""
-    if enabled:
-        use_fused_adam(model.policy)
+    """What ``RunConfig.fast_torch`` does around ``model.learn()``: no distribution checks when
+    ``enabled`` (the model itself is built with :func:`fast_torch_kwargs`)."""
     with distribution_checks(not enabled):
         yield
 
@@ -535,6 +534,7 @@ def train(
     venv = make_vec_env(config.env_options(), config.n_envs, config.seed, backend=config.vec)
     algo = {"ppo": PPO, "a2c": A2C}[config.algo]
     kwargs, per_update = schedules.resolve(config.hyperparams, config.steps)
+    kwargs = fast_torch_kwargs(config.algo, config.fast_torch, kwargs)
     model = algo("MlpPolicy", venv, seed=config.seed, device="cpu", verbose=0, **kwargs)
     model.set_logger(configure(str(run_dir / "tb"), ["tensorboard"]))
     callback = ProtocolEval(config, run_dir, model.observation_space)
@@ -599,8 +599,12 @@ def evaluate_run(
     episodes: int | None = None,
     deterministic: bool | None = None,
     seed: int = 0,
+    record: Recorder | None = None,
 ) -> EvalResult:
     """Evaluate a finished run's final policy on any env.
+
+    ``record`` sees every episode's world after each reset and step (for a video, see
+    :class:`crop_marl.rl.video.EpisodeRecorder`).
 
     Raises:
         ValueError: the env's observation space does not match the policy's (e.g. Full
@@ -624,4 +628,5 @@ def evaluate_run(
         episodes or protocol.episodes,
         protocol.deterministic if deterministic is None else deterministic,
         seed,
+        record=record,
     )
