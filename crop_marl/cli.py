@@ -1,4 +1,8 @@
-"""The ``crop-marl`` command line: envs, render, train, evaluate, demo, sweep, report, bench."""
+"""The ``crop-marl`` command line: envs, render, play, train, evaluate, demo, sweep, report, bench.
+
+``envs`` and the parser itself need only the environment suite; a command that needs an extra
+(``train`` for torch and SB3, ``human`` for pygame, …) says which in one line when it is missing.
+"""
 
 from __future__ import annotations
 
@@ -9,8 +13,37 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from . import __version__
 from .argtypes import positive_int
 from .env.crop import make_observation, parse_observation_arg
+from .tables import format_table
+
+EXTRAS = {
+    "torch": "train",
+    "stable_baselines3": "train",
+    "supersuit": "train",
+    "matplotlib": "train",
+    "tensorboard": "train",
+    "rich": "train",
+    "tqdm": "train",
+    "rliable": "train",
+    "PIL": "train",
+    "ray": "ray",
+    "pygame": "human",
+    "imageio": "video",
+    "imageio_ffmpeg": "video",
+}
+"""Top-level module → the extra of pyproject.toml that installs it."""
+EXTRA_NAMES = {"train": "training extra", "ray": "ray extra", "human": "human extra"}
+
+
+def missing_extra(command: str, err: ModuleNotFoundError) -> str | None:
+    """The one line that says which extra ``command`` needs, or None if ``err`` is no extra's."""
+    extra = EXTRAS.get((err.name or "").split(".")[0])
+    if extra is None:
+        return None
+    what = EXTRA_NAMES.get(extra, f"{extra} extra")
+    return f"crop-marl {command} needs the {what}: pip install 'crop-marl[{extra}]'"
 
 
 def _observation(text: str) -> Any:
@@ -29,39 +62,28 @@ OBS_HELP = (
 
 
 def cmd_envs(args: argparse.Namespace) -> int:
-    from rich.console import Console
-    from rich.table import Table
-
     from .env.registry import get_spec, names
 
-    table = Table(title="crop_marl environments")
-    for col in (
-        "name",
-        "paper",
-        "agents",
-        "size",
-        "layouts",
-        "max steps",
-        "optimal",
-        "evaluated on",
-    ):
-        table.add_column(col)
+    rows = []
     for name in names():
         spec = get_spec(name)
         distinct = len(set(spec.layouts))
         layouts = f"{len(spec.layouts)} ({distinct} distinct)" if spec.is_pool else "1"
-        rows, cols = spec.layouts[0].shape
-        table.add_row(
-            name,
-            spec.paper,
-            str(spec.n_agents),
-            f"{rows}x{cols}",
-            layouts,
-            str(spec.max_steps),
-            f"{spec.optimal_return:g}",
-            ", ".join(spec.evaluate_on),
+        rows_, cols = spec.layouts[0].shape
+        rows.append(
+            (
+                name,
+                spec.paper,
+                spec.n_agents,
+                f"{rows_}x{cols}",
+                layouts,
+                spec.max_steps,
+                f"{spec.optimal_return:g}",
+                ", ".join(spec.evaluate_on),
+            )
         )
-    Console().print(table)
+    columns = ("name", "paper", "agents", "size", "layouts", "max steps", "optimal", "evaluated on")
+    print(format_table(columns, rows, "crop_marl environments", right=("agents", "max steps")))
     return 0
 
 
@@ -177,29 +199,53 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def video_path(video: Path, label: str, several: bool) -> Path:
+    """``--video`` itself for one env; ``NAME-<env>.gif`` beside it for each of several."""
+    if not several:
+        return video
+    safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in label)
+    return video.with_name(f"{video.stem}-{safe}{video.suffix}")
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from rich.console import Console
-    from rich.table import Table
-
     from .rl.train import evaluate_run
+    from .rl.video import EpisodeRecorder, check_video_path, write_video
 
-    table = Table(title=f"evaluation of {args.run_dir}")
-    for col in ("env", "episodes", "return", "per agent", "success", "holes", "collisions"):
-        table.add_column(col)
+    video = check_video_path(args.video) if args.video else None
+    rows = []
     det = None if args.deterministic is None else args.deterministic == "greedy"
     for target in args.env:
-        result = evaluate_run(args.run_dir, target, args.episodes, det, args.seed)
+        recorder = EpisodeRecorder(args.video_episodes) if video else None
+        result = evaluate_run(args.run_dir, target, args.episodes, det, args.seed, recorder)
         per_agent = " ".join(f"{r:.1f}" for r in result.agent_returns)
-        table.add_row(
-            target,
-            str(len(result.lengths)),
-            f"{result.mean_return:.2f}",
-            per_agent,
-            f"{result.success_rate:.0%}",
-            f"{result.hole_rate:.0%}",
-            f"{result.collisions_per_episode:.2f}",
+        rows.append(
+            (
+                target,
+                len(result.lengths),
+                f"{result.mean_return:.2f}",
+                per_agent,
+                f"{result.success_rate:.0%}",
+                f"{result.hole_rate:.0%}",
+                f"{result.collisions_per_episode:.2f}",
+            )
         )
-    Console().print(table)
+        if recorder is not None and video is not None:
+            path = write_video(recorder.frames(), video_path(video, target, len(args.env) > 1))
+            kept = len(recorder.states)
+            print(f"wrote {path} ({kept} episode{'s' * (kept != 1)}, {recorder.n_frames} frames)")
+    columns = ("env", "episodes", "return", "per agent", "success", "holes", "collisions")
+    right = ("episodes", "return", "success", "holes", "collisions")
+    print(format_table(columns, rows, f"evaluation of {args.run_dir}", right=right))
+    return 0
+
+
+def cmd_play(args: argparse.Namespace) -> int:
+    from .env.parallel_env import GridParallelEnv
+    from .env.play import play
+
+    env = GridParallelEnv(args.env, n_agents=args.n_agents, random_start=args.random_start)
+    episodes = play(env, seed=args.seed)
+    print(f"played {len(episodes)} episode{'s' * (len(episodes) != 1)}")
     return 0
 
 
@@ -215,6 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="crop-marl",
         description="CROP (Compact Reshaped Observation Processing) on holey gridworlds and mazes.",
     )
+    parser.add_argument("--version", action="version", version=f"crop-marl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("envs", help="list the registered environments")
@@ -235,6 +282,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ansi", action="store_true", help="also print the map as text")
     p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser(
+        "play",
+        help="play an environment from the keyboard (arrows / WASD; several agents in turn)",
+        description="Arrow keys or W A S D move the agent whose turn it is (framed in yellow); "
+        "with several agents each chooses in turn and the env steps once all have. r restarts, "
+        "q or Escape quits. Needs pygame: pip install 'crop-marl[human]'.",
+    )
+    p.add_argument("env", help="registered name or layout file")
+    p.add_argument("--n-agents", type=positive_int, default=None)
+    p.add_argument("--random-start", action="store_true")
+    p.add_argument("--seed", type=int, default=0, help="the first episode's reset seed")
+    p.set_defaults(func=cmd_play)
 
     p = sub.add_parser("train", help="train one run with the paper's protocol")
     p.add_argument("--env", default="HoleyGrid", help="training env (name or layout file)")
@@ -317,6 +377,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--actions", dest="deterministic", choices=["greedy", "sampled"], default=None)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--video",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="record the episodes to FILE.gif (Pillow) or FILE.mp4 (crop-marl[video]); with "
+        "several --env, one file each, named FILE-<env>.gif",
+    )
+    p.add_argument(
+        "--video-episodes",
+        type=positive_int,
+        default=3,
+        help="episodes in the video, the first ones (default 3; a maze protocol plays 100)",
+    )
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("demo", help="the paper's headline result in a few minutes")
@@ -337,6 +411,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
+    except ModuleNotFoundError as err:
+        line = missing_extra(args.command, err)
+        if line is None:
+            raise
+        print(line, file=sys.stderr)
+        return 1
     except (ValueError, FileNotFoundError) as err:
         print(f"crop-marl {args.command}: error: {err}", file=sys.stderr)
         return 2

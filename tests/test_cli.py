@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -18,7 +19,7 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 @pytest.fixture(autouse=True)
 def _wide_console(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("COLUMNS", "200")  # rich tables: no wrapped cells in captured output
+    monkeypatch.setenv("COLUMNS", "200")  # tables: no folded cells in captured output
 
 
 def run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
@@ -32,12 +33,13 @@ def run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, 
 
 
 def table_rows(out: str) -> dict[str, list[str]]:
-    """The body rows of a rich table: first cell -> the other cells."""
+    """The body rows of a table (crop_marl.tables, unfolded): first cell -> the other cells."""
+    lines = out.splitlines()
+    body = lines[next(i for i, ln in enumerate(lines) if ln.startswith("---")) + 1 :]
     rows = {}
-    for line in out.splitlines():
-        cells = [c.strip() for c in line.split("│")[1:-1]]
-        if cells:
-            rows[cells[0]] = cells[1:]
+    for line in body:
+        cells = re.split(r"\s{2,}", line.strip())
+        rows[cells[0]] = cells[1:]
     return rows
 
 
@@ -210,3 +212,109 @@ def test_evaluate_a_full_run_on_another_size_is_a_clear_error(
     assert code == 0, err
     code, _, err = run(["evaluate", str(tmp_path / "full"), "--env", "Maze11"], capsys)
     assert code == 2 and "observation shape (11, 11) != the policy's (7, 9)" in err
+
+
+# --- polish: version, python -m, folding tables, bundled specs, extras ------------------------
+
+
+def test_version(capsys: pytest.CaptureFixture[str]) -> None:
+    from crop_marl import __version__
+
+    code, out, _ = run(["--version"], capsys)
+    assert code == 0 and out.strip() == f"crop-marl {__version__}"
+
+
+def test_python_dash_m_runs_the_command_line() -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", "crop_marl", "--version"], capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode == 0 and done.stdout.startswith("crop-marl ")
+
+
+def test_envs_table_folds_at_80_columns_keeping_every_name_whole(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from crop_marl.env.registry import names
+
+    monkeypatch.setenv("COLUMNS", "80")
+    code, out, _ = run(["envs"], capsys)
+    assert code == 0
+    lines = out.splitlines()
+    assert max(len(line) for line in lines) <= 80
+    first_cells = {line.split("  ")[0].strip() for line in lines}
+    assert set(names()) <= first_cells  # no name cut or folded
+    assert "…" not in out
+    # the evaluated-on names are all there, folded onto more lines
+    assert "HoleyGridShift2_4a" in out.replace("\n", "").replace(" ", "")
+
+
+def test_evaluate_table_fits_80_columns(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["train", "--observation", "radius", "--steps", "64", "--eval-every", "64"]
+    argv += ["--n-envs", "1", "--hyperparams", '{"n_steps": 64}', "--eval-env", "HoleyGrid"]
+    assert (
+        run([*argv, "--out", str(tmp_path / "r"), "--exact-out", "--no-progress"], capsys)[0] == 0
+    )
+    monkeypatch.setenv("COLUMNS", "80")
+    code, out, _ = run(
+        ["evaluate", str(tmp_path / "r"), "--env", "HoleyGridShift2_4a:n_agents=4"], capsys
+    )
+    assert code == 0 and max(len(line) for line in out.splitlines()) <= 80
+    assert "HoleyGridShift2_4a:n_agents=4" in out.replace("\n", "").replace(" ", "")
+
+
+def test_sweep_finds_a_bundled_spec_by_name(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, _, err = run(["sweep", "tiny", "--out", str(tmp_path / "s"), "--dry-run"], capsys)
+    assert code == 0, err
+    assert "sweep tiny" in err and "HoleyGrid__radius-ppo__s0" in err
+    code, _, err = run(["sweep", "nosuch", "--out", str(tmp_path / "s"), "--dry-run"], capsys)
+    assert code == 2
+    assert "'nosuch' is neither a file nor a bundled spec (bundled: " in err and "paper" in err
+
+
+def test_bundled_specs_are_the_examples_specs() -> None:
+    from crop_marl.experiments.sweep_spec import bundled_specs, load_spec, resolve_spec
+
+    root = Path(__file__).resolve().parent.parent
+    assert bundled_specs() == sorted(p.stem for p in (root / "examples" / "specs").glob("*.toml"))
+    assert resolve_spec("paper").name == "paper.toml"
+    assert load_spec("paper").name == load_spec(root / "examples" / "specs" / "paper.toml").name
+
+
+@pytest.mark.parametrize(
+    ("argv", "line"),
+    [
+        (
+            ["train", "--steps", "64"],
+            "crop-marl train needs the training extra: pip install 'crop-marl[train]'",
+        ),
+        (
+            ["play", "HoleyGrid"],
+            "crop-marl play needs the human extra: pip install 'crop-marl[human]'",
+        ),
+    ],
+)
+def test_a_command_without_its_extra_says_which_in_one_line(argv: list[str], line: str) -> None:
+    # the modules the extra brings, made unimportable in a fresh interpreter
+    code = (
+        "import sys\n"
+        "for m in ('torch', 'stable_baselines3', 'supersuit', 'pygame'): sys.modules[m] = None\n"
+        "from crop_marl.cli import main\n"
+        f"sys.exit(main({argv!r}))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1
+    assert done.stderr.strip() == line
+
+
+def test_missing_extra_maps_modules_to_extras() -> None:
+    from crop_marl.cli import missing_extra
+
+    err = ModuleNotFoundError("No module named 'imageio_ffmpeg'", name="imageio_ffmpeg")
+    assert missing_extra("evaluate", err) == (
+        "crop-marl evaluate needs the video extra: pip install 'crop-marl[video]'"
+    )
+    assert missing_extra("train", ModuleNotFoundError("x", name="not_an_extra")) is None

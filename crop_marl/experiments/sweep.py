@@ -637,7 +637,10 @@ def add_parser(subparsers: Any) -> None:
             "and rerun the same command to resume; failed runs are retried."
         ),
     )
-    p.add_argument("spec", help="spec file, e.g. examples/specs/evaluation.toml")
+    p.add_argument(
+        "spec",
+        help="spec file, or a bundled spec by name: paper, evaluation, benchmark, tiny, …",
+    )
     p.add_argument("--out", required=True, help="sweep folder (created)")
     p.add_argument(
         "--seeds", type=positive_int, default=None, help="seeds 0..N-1 instead of the spec's"

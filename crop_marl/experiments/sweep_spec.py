@@ -155,15 +155,44 @@ class SweepSpec:
         }
 
 
-def load_spec(path: str | Path) -> SweepSpec:
-    """Read and validate a spec file.
+def bundled_specs_dir() -> Path:
+    """The experiment specs shipped with the package (in the wheel), else the repository's."""
+    package = Path(__file__).parent.parent  # crop_marl/ (this file is crop_marl/experiments/…)
+    packaged = package / "specs"
+    return packaged if packaged.is_dir() else package.parent / "examples" / "specs"
+
+
+def bundled_specs() -> list[str]:
+    """The names of the bundled specs (``paper``, ``tiny``, …), sorted."""
+    return sorted(p.stem for p in bundled_specs_dir().glob("*.toml"))
+
+
+def resolve_spec(spec: str | Path) -> Path:
+    """A spec file: ``spec`` itself when it is a file, else the bundled spec of that name.
 
     Raises:
-        SpecError: the file is missing, not TOML, or breaks the schema (see the module docstring).
+        SpecError: neither a file nor a bundled spec's name (the message lists them).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise SpecError(f"spec file {str(path)!r} does not exist")
+    path = Path(spec)
+    if path.is_file():
+        return path
+    bundled = bundled_specs_dir() / f"{path.name}.toml"
+    if path.name == str(spec) and path.suffix == "" and bundled.is_file():
+        return bundled
+    raise SpecError(
+        f"spec {str(spec)!r} is neither a file nor a bundled spec "
+        f"(bundled: {', '.join(bundled_specs())})"
+    )
+
+
+def load_spec(path: str | Path) -> SweepSpec:
+    """Read and validate a spec file, or a bundled spec given by name (``"paper"``).
+
+    Raises:
+        SpecError: no such file or bundled spec, not TOML, or it breaks the schema (see the
+            module docstring).
+    """
+    path = resolve_spec(path)
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:

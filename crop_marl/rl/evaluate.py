@@ -27,10 +27,12 @@ from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
 from ..env.core import GridCore
-from ..env.engine import BLOCKED_BY_AGENT, FELL_IN_HOLE, REACHED_GOAL
+from ..env.engine import BLOCKED_BY_AGENT, FELL_IN_HOLE, REACHED_GOAL, GridWorld
 
 Policy = Callable[[NDArray[Any], bool], NDArray[np.int64]]
 """(batch of observations, deterministic) → (batch,) actions."""
+Recorder = Callable[[int, GridWorld], None]
+"""Called with (episode index, world) after each reset and each step, e.g. to make a video."""
 
 MAX_PARALLEL = 128
 
@@ -119,6 +121,7 @@ def run_episodes(
     deterministic: bool,
     seed: int = 0,
     options: list[dict[str, Any]] | None = None,
+    record: Recorder | None = None,
 ) -> EvalResult:
     """Play ``episodes`` episodes of ``GridParallelEnv(**env_options)`` with ``policy``.
 
@@ -129,6 +132,8 @@ def run_episodes(
         deterministic: greedy actions (True) or sampled ones.
         seed: episode ``e`` resets with ``seed + e``.
         options: optional reset options per episode (e.g. start cells), ``len == episodes``.
+        record: sees every episode's world after its reset and after each of its steps
+            (:class:`crop_marl.rl.video.EpisodeRecorder`); it must not change the world.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -138,7 +143,7 @@ def run_episodes(
 
     with torch.random.fork_rng(devices=[]):
         torch.random.default_generator.manual_seed(seed)
-        return _play(policy, env_options, episodes, deterministic, seed, options)
+        return _play(policy, env_options, episodes, deterministic, seed, options, record)
 
 
 @dataclass
@@ -200,6 +205,7 @@ def _play(
     deterministic: bool,
     seed: int,
     options: list[dict[str, Any]] | None,
+    record: Recorder | None = None,
 ) -> EvalResult:
     cores = _cores(env_options, min(episodes, MAX_PARALLEL))
     n_agents = cores[0].n_agents
@@ -211,6 +217,9 @@ def _play(
 
     running = [_start(core, e, seed, options) for e, core in enumerate(cores)]
     next_episode = len(running)
+    if record is not None:
+        for ep in running:
+            record(ep.index, ep.core.world)
     while running:
         batch = np.stack([o for ep in running for o in ep.obs])
         actions = policy(batch, deterministic).tolist()
@@ -224,6 +233,8 @@ def _play(
                 k += 1
             rewards, terminated, truncated = world.step(joint)
             ep.length += 1
+            if record is not None:
+                record(ep.index, world)
             events = world.events
             for i in acting:
                 ep.returns[i] += rewards[i]
@@ -245,6 +256,8 @@ def _play(
             collisions[e], lengths[e] = ep.collisions, ep.length
             if next_episode < episodes:
                 started.append(_start(core, next_episode, seed, options))
+                if record is not None:
+                    record(next_episode, core.world)
                 next_episode += 1
         running = going_on + started
     return EvalResult(returns, success, holes, collisions, lengths)
