@@ -1,4 +1,4 @@
-"""Videos of evaluation episodes: the recorder, GIF and MP4 files, ``crop-marl evaluate --video``."""
+"""Videos of evaluation episodes: the recorder, GIF and MP4 files, `crop-marl evaluate --video`."""
 
 from __future__ import annotations
 
