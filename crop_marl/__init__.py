@@ -6,9 +6,12 @@ Environments::
     par = crop_marl.parallel_env("HoleyGrid", observation="radius")   # PettingZoo Parallel
     aec = crop_marl.env("Mazes7", observation="object")                # PettingZoo AEC
     gym = gymnasium.make("crop_marl/Maze7-v0", observation="action")   # Gymnasium, one agent
+    venv = crop_marl.make_vec_env({"env": "HoleyGrid_2a"}, n_envs=4)  # SB3 (crop-marl[train])
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 from .env.augment import Rad
 from .env.crop import Action, Composed, Full, Object, Radius, make_observation
@@ -36,6 +39,7 @@ __all__ = [
     "Radius",
     "env",
     "get_spec",
+    "make_vec_env",
     "load_layout",
     "make_observation",
     "names",
@@ -43,3 +47,18 @@ __all__ = [
     "parse_layout",
     "raw_env",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    # make_vec_env needs the training extra (SB3, supersuit, torch): imported on first use, so
+    # `import crop_marl` stays the environment suite alone
+    if name == "make_vec_env":
+        try:
+            from .rl.vec import make_vec_env
+        except ModuleNotFoundError as err:
+            raise ModuleNotFoundError(
+                "crop_marl.make_vec_env needs the training extra: pip install 'crop-marl[train]'",
+                name=err.name,
+            ) from err
+        return make_vec_env
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -15,6 +15,8 @@ the fix can go). Layout of HoleyGrid (and of HoleyGrid_2a, whose agent_1 starts 
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import warnings
 from typing import Any
 
@@ -26,6 +28,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecMonitor
 
+import crop_marl
 from crop_marl.env.parallel_env import GridParallelEnv
 from crop_marl.rl.evaluate import run_episodes
 from crop_marl.rl.vec import KeepEndedAgents, SeededSB3VecEnv, TeamMonitor, make_vec_env
@@ -399,3 +402,25 @@ def test_team_monitor_rejects_slots_that_do_not_split_into_groups() -> None:
 def test_make_vec_env_rejects_bad_n_envs(n_envs: Any) -> None:
     with pytest.raises(ValueError, match="n_envs"):
         make_vec_env({"env": "HoleyGrid"}, n_envs=n_envs)
+
+
+# --- the public entry point -------------------------------------------------------------------
+
+
+def test_make_vec_env_is_public_and_trains_sb3s_ppo() -> None:
+    assert crop_marl.make_vec_env is make_vec_env and "make_vec_env" in crop_marl.__all__
+    venv = crop_marl.make_vec_env({"env": "HoleyGrid_2a", "observation": "radius"}, 2, seed=0)
+    assert venv.num_envs == 4  # 2 copies x 2 agents, one shared policy
+    model = PPO("MlpPolicy", venv, seed=0, device="cpu", n_steps=32, batch_size=64)
+    model.learn(total_timesteps=128)
+    assert model.num_timesteps >= 128
+
+
+def test_import_crop_marl_loads_no_training_library() -> None:
+    code = (
+        "import sys, crop_marl\n"
+        "heavy = ('torch', 'stable_baselines3', 'supersuit', 'matplotlib')\n"
+        "print([m for m in heavy if m in sys.modules])\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "[]"

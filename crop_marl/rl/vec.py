@@ -170,6 +170,14 @@ def make_vec_env(
 ) -> TeamMonitor:
     """The SB3 vector env of ``n_envs`` copies of ``GridParallelEnv(**env_options)``.
 
+    Public as ``crop_marl.make_vec_env``: PettingZoo's own SB3 recipe (supersuit's
+    ``pettingzoo_env_to_vec_env_v1`` + ``black_death_v3``) fails on these envs (see the module
+    docstring); this is the same stack with those faults fixed, or the native one. Every agent of
+    every copy is a slot, and all slots share one policy::
+
+        venv = crop_marl.make_vec_env({"env": "HoleyGrid_2a", "observation": "radius"}, 4, seed=0)
+        PPO("MlpPolicy", venv).learn(10_000)
+
     Args:
         env_options: keyword arguments of :class:`~crop_marl.env.parallel_env.GridParallelEnv`.
         n_envs: env copies; the vector env has ``n_envs · n_agents`` slots.
