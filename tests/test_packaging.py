@@ -1,7 +1,9 @@
-"""The wheel carries the environment suite's data: a non-editable install finds every layout."""
+"""The wheel carries the suite's data (layouts, registry, specs), and a plain ``pip install .`` is
+the environment suite alone: no torch, SB3, supersuit or matplotlib."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import tomllib
@@ -37,3 +39,71 @@ def test_wheel_ships_every_layout_and_the_registry(tmp_path):
     missing = {f for f in layouts if f"crop_marl/envs/{f}" not in names}
     assert not missing, f"layout files missing from the wheel: {sorted(missing)}"
     assert "crop_marl/py.typed" in names
+
+
+@pytest.mark.slow
+def test_wheel_ships_the_experiment_specs(tmp_path):
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--quiet",
+            "--no-deps",
+            "-w",
+            str(tmp_path),
+            str(ROOT),
+        ],
+        check=True,
+    )
+    (wheel,) = tmp_path.glob("crop_marl-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    specs = {p.name for p in (ROOT / "examples" / "specs").glob("*.toml")}
+    assert {"paper.toml", "tiny.toml"} <= specs
+    missing = {f for f in specs if f"crop_marl/specs/{f}" not in names}
+    assert not missing, f"specs missing from the wheel: {sorted(missing)}"
+
+
+@pytest.mark.slow
+def test_plain_install_is_the_environment_suite_without_torch(tmp_path):
+    """A fresh venv, ``pip install .`` (not editable): no torch, SB3, supersuit or matplotlib; the
+    env quickstart runs; ``crop-marl envs`` works; a training command names its extra."""
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    python = venv / "bin" / "python"
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    subprocess.run(
+        [str(python), "-m", "pip", "install", "--quiet", str(ROOT)],
+        check=True,
+        env=env,
+        timeout=900,
+    )
+
+    def run(*argv: str) -> subprocess.CompletedProcess[str]:
+        # from an empty folder, so nothing of the checkout is importable
+        return subprocess.run(
+            [*argv], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300
+        )
+
+    heavy = ("torch", "stable_baselines3", "supersuit", "matplotlib", "rich", "pygame")
+    found = run(
+        str(python),
+        "-c",
+        f"import importlib.util as u; print([m for m in {heavy!r} if u.find_spec(m)])",
+    )
+    assert found.stdout.strip() == "[]", found.stderr
+    quickstart = run(str(python), str(ROOT / "examples" / "env_quickstart.py"))
+    assert quickstart.returncode == 0, quickstart.stderr
+    assert "seed 1 again gives the same one: True" in quickstart.stdout
+    imported = run(str(python), "-c", "import crop_marl; print(crop_marl.__file__)")
+    assert str(venv) in imported.stdout  # the installed copy, not the checkout
+    script = venv / "bin" / "crop-marl"
+    envs = run(str(script), "envs")
+    assert envs.returncode == 0 and "HoleyGridShift2_4a" in envs.stdout
+    train = run(str(script), "train", "--steps", "64")
+    assert train.returncode == 1
+    assert train.stderr.strip() == (
+        "crop-marl train needs the training extra: pip install 'crop-marl[train]'"
+    )
+    assert run(str(script), "--version").stdout.startswith("crop-marl ")
