@@ -1,25 +1,43 @@
-# Set-up and the two commands of the README. The venv pins torch's CPU wheel (any recent torch
-# works for users; this keeps a fresh machine from pulling a multi-GB CUDA build).
+# Set-up and the two commands of the README. The venv gets PyTorch's CPU build (no multi-GB CUDA
+# libraries) from PyTorch's CPU wheel index; where that index cannot be reached, the plain pins
+# instead (on this project's machines a local wheel directory provides the CPU build). Then the
+# package with every extra: training, Ray, pygame, video, the consumer examples, dev tools.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
+TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
 TORCH ?= torch==2.13.0
+# BenchMARL needs torchvision; the release built for the torch above, or pip replaces torch
+TORCHVISION ?= torchvision==0.28.0
+EXTRAS ?= all,dev
 
-.PHONY: setup demo test test-fast lint bench clean
+.PHONY: setup torch demo test test-fast lint bench clean
 
-$(BIN)/.installed: pyproject.toml
+$(BIN)/.torch:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet "$(TORCH)"
-	$(BIN)/pip install --quiet -e ".[dev,ray]"
+	@if $(BIN)/python -c "import sys, urllib.request; urllib.request.urlopen(sys.argv[1], timeout=15)" \
+			"$(TORCH_INDEX)/torch/" 2>/dev/null; then \
+		echo "torch: the CPU build from $(TORCH_INDEX)"; \
+		$(BIN)/pip install --quiet --index-url "$(TORCH_INDEX)" "$(TORCH)" "$(TORCHVISION)"; \
+	else \
+		echo "torch: $(TORCH_INDEX) unreachable, installing the plain pins $(TORCH) $(TORCHVISION)"; \
+		$(BIN)/pip install --quiet "$(TORCH)" "$(TORCHVISION)"; \
+	fi
 	touch $@
+
+$(BIN)/.installed: pyproject.toml $(BIN)/.torch
+	$(BIN)/pip install --quiet -e ".[$(EXTRAS)]"
+	touch $@
+
+torch: $(BIN)/.torch  ## only the venv and the CPU torch
 
 setup: $(BIN)/.installed
 
 demo: setup  ## the main job: Radius CROP vs Full Observation on HoleyGrid -> HoleyGridShift
 	$(BIN)/crop-marl demo --out demo
 
-test: setup  ## the whole test suite, slow learning tests included
+test: setup  ## the whole test suite, slow learning tests and the consumer examples included
 	$(BIN)/pytest -q
 
 test-fast: setup
