@@ -171,13 +171,16 @@ def resolve_spec(spec: str | Path) -> Path:
     """A spec file: ``spec`` itself when it is a file, else the bundled spec of that name.
 
     Raises:
-        SpecError: neither a file nor a bundled spec's name (the message lists them).
+        SpecError: a path that is no file, or a name that is no bundled spec (the message
+            lists them).
     """
     path = Path(spec)
     if path.is_file():
         return path
+    if path.name != str(spec) or path.suffix:  # a path, not a name
+        raise SpecError(f"spec file {str(path)!r} does not exist")
     bundled = bundled_specs_dir() / f"{path.name}.toml"
-    if path.name == str(spec) and path.suffix == "" and bundled.is_file():
+    if bundled.is_file():
         return bundled
     raise SpecError(
         f"spec {str(spec)!r} is neither a file nor a bundled spec "
