@@ -25,8 +25,8 @@ test: setup  ## the whole test suite, slow learning tests included
 test-fast: setup
 	$(BIN)/pytest -q -m "not slow"
 
-lint: setup
-	$(BIN)/ruff check . && $(BIN)/ruff format --check .
+lint: setup  ## ruff, and the layers' import contracts (pyproject's [tool.importlinter])
+	$(BIN)/ruff check . && $(BIN)/ruff format --check . && $(BIN)/lint-imports
 
 bench: setup
 	$(BIN)/crop-marl bench --json bench.json

@@ -9,8 +9,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+from numpy.typing import NDArray
+
 from .argtypes import positive_int
 from .env.crop import make_observation, parse_observation_arg
+from .env.parallel_env import GridParallelEnv
+from .env.registry import get_spec, names
+from .env.render import ansi, coverage_rgb, layout_rgb, mosaic, rgb_array
+from .experiments import bench, report, sweep
 
 
 def _observation(text: str) -> Any:
@@ -31,8 +38,6 @@ OBS_HELP = (
 def cmd_envs(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
-
-    from .env.registry import get_spec, names
 
     table = Table(title="crop_marl environments")
     for col in (
@@ -65,12 +70,17 @@ def cmd_envs(args: argparse.Namespace) -> int:
     return 0
 
 
+def save_png(image: NDArray[np.uint8], path: str | Path) -> Path:
+    """Write an RGB array ((rows, cols, 3) uint8) as PNG, creating the folder."""
+    import matplotlib.image  # only this command writes PNGs: keep matplotlib out of the others
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    matplotlib.image.imsave(path, image)
+    return path
+
+
 def cmd_render(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from .env.parallel_env import GridParallelEnv
-    from .env.render import coverage_rgb, layout_rgb, mosaic, rgb_array, save_png
-
     env = GridParallelEnv(
         args.env,
         observation=args.observation,
@@ -94,15 +104,12 @@ def cmd_render(args: argparse.Namespace) -> int:
         + (f", {core.observation.describe()})" if args.observation else ")")
     )
     if args.ansi:
-        from .env.render import ansi
-
         print(ansi(core.world))
     return 0
 
 
 def _config_from_args(args: argparse.Namespace):
-    from .env.registry import get_spec
-    from .rl.train import RunConfig
+    from .rl.train import RunConfig  # torch: imported by the commands that train or evaluate
 
     stop = None
     if args.stop is not None:
@@ -306,8 +313,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=positive_int, default=200_000, help="budget per run")
     p.set_defaults(func=cmd_demo)
-
-    from .experiments import bench, report, sweep
 
     for module in (sweep, report, bench):
         module.add_parser(sub)

@@ -1,9 +1,11 @@
-"""Pictures of the grid: text, RGB arrays, observation coverage (paper's Figure 1), PNG files."""
+"""Pictures of the grid: text, RGB arrays, observation coverage (paper's Figure 1), mosaics.
+
+Arrays only: writing them as PNG files (with matplotlib) is ``crop-marl render``'s job.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
@@ -139,13 +141,3 @@ def mosaic(
         r, c = divmod(k, columns)
         out[r * (h + gap) : r * (h + gap) + h, c * (w + gap) : c * (w + gap) + w] = img
     return out
-
-
-def save_png(image: NDArray[np.uint8], path: str | Path) -> Path:
-    """Write an RGB array as PNG (creating the folder)."""
-    import matplotlib.image
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    matplotlib.image.imsave(path, image)
-    return path
