@@ -42,11 +42,13 @@ project's performance targets.
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import math
 import os
 import platform
 import statistics
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -54,7 +56,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import gymnasium
 import numpy as np
+from gymnasium.spaces import Discrete
+
+# The CLI imports this module for every command and the rl layer imports torch, so
+# imports from crop_marl.rl stay inside the functions that train or load a model.
+from ..env.core import GridCore
+from ..env.grid import AGENT, free_cells
+from ..env.gym_env import GridEnv
+from ..env.parallel_env import GridParallelEnv
+from ..env.parallel_env import env as aec_env
+from . import sweep
 
 VIEWS = ("parallel", "aec", "gym")
 ENVS = ("HoleyGrid", "Maze11", "Mazes11")
@@ -175,8 +188,6 @@ def _actions(n: int = 4096, seed: int = 0) -> list[int]:
 
 
 def _parallel_runner(env_name: str, obs: str, count_agents: bool = False) -> Callable[[int], int]:
-    from ..env.parallel_env import GridParallelEnv
-
     env = GridParallelEnv(env_name, observation=obs)
     acts, k = _actions(), 0
     env.reset(seed=0)
@@ -197,8 +208,6 @@ def _parallel_runner(env_name: str, obs: str, count_agents: bool = False) -> Cal
 
 
 def _aec_runner(env_name: str, obs: str) -> Callable[[int], int]:
-    from ..env.parallel_env import env as aec_env
-
     env = aec_env(env_name, observation=obs)
     acts, k = _actions(), 0
     env.reset(seed=0)
@@ -223,8 +232,6 @@ def _aec_runner(env_name: str, obs: str) -> Callable[[int], int]:
 
 
 def _gym_runner(env_name: str, obs: str) -> Callable[[int], int]:
-    from ..env.gym_env import GridEnv
-
     env = GridEnv(env_name, observation=obs)
     acts, k = _actions(), 0
     env.reset(seed=0)
@@ -265,9 +272,6 @@ def _sampler(run: Callable[[int], int], seconds: float, chunk: int = 500) -> Cal
 
 def bench_obs(budget: Budget) -> dict[str, float]:
     """µs per call of each observation function, cycling over HoleyGrid's free cells."""
-    from ..env.core import GridCore
-    from ..env.grid import AGENT, free_cells
-
     samplers = {}
     for obs in OBS:
         core = GridCore("HoleyGrid", obs)
@@ -304,8 +308,6 @@ def _make_project_vec(env_options: dict[str, Any], backend: str, seed: int = 0) 
 def _dummy_gym(obs: str) -> Any:
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
-    from ..env.gym_env import GridEnv
-
     return VecMonitor(DummyVecEnv([lambda: GridEnv("HoleyGrid", observation=obs)] * VEC_COPIES))
 
 
@@ -341,8 +343,6 @@ def bench_vec(budget: Budget) -> dict[str, float]:
 
 def _nothing_env(space: Any, max_steps: int) -> Any:
     """A Gymnasium env with ``space`` as observation space that does nothing, fast."""
-    import gymnasium
-    from gymnasium.spaces import Discrete
 
     class DoNothing(gymnasium.Env):
         def __init__(self) -> None:
@@ -377,8 +377,6 @@ def bench_train(budget: Budget) -> dict[str, float]:
     are medians over rounds.
     """
     import torch
-
-    from ..env.parallel_env import GridParallelEnv
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -464,8 +462,6 @@ def _train_profile(budget: Budget) -> dict[str, float]:
     from stable_baselines3 import PPO
     from stable_baselines3.common.utils import obs_as_tensor
 
-    from ..env.parallel_env import GridParallelEnv
-
     options = {"env": "HoleyGrid", "observation": "full"}
     venvs = {b: _make_project_vec(options, b) for b in BACKENDS}
     env = GridParallelEnv(**options)
@@ -549,11 +545,7 @@ def _sweep_spec(budget: Budget, workers: int) -> Any:
 
 def bench_sweep(budget: Budget) -> dict[str, float]:
     """Wall time of :func:`crop_marl.experiments.sweep.run_sweep`, same runs, 1 and 2 workers."""
-    import io
-
     from rich.console import Console
-
-    from . import sweep
 
     # Start the sweep's worker server (forkserver, which preloads torch) before timing, so that
     # neither measurement pays for it.
@@ -779,8 +771,6 @@ def print_tables(result: dict[str, Any], console: Any = None) -> None:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    import sys
-
     result = run_bench(args.quick, args.only, log=lambda line: print(line, file=sys.stderr))
     print_tables(result)
     if args.json:

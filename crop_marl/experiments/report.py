@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import re
 import time
@@ -26,6 +27,11 @@ from typing import Any
 
 import numpy as np
 
+# The CLI imports this module for every command and the rl layer imports torch, so
+# imports from crop_marl.rl stay inside the functions that train or load a model.
+from .. import __version__
+from ..env.parallel_env import GridParallelEnv
+from ..env.registry import get_spec
 from .claims import ALL_METHODS, ClaimResult, check_all
 from .results import (
     VALIDATION,
@@ -85,8 +91,6 @@ def eval_labels(methods: dict[str, list[RunData]]) -> list[str]:
 
 def env_threshold(name: str) -> float:
     """The registry's solved bar for an eval label (``Maze7``, ``HoleyGrid@4a``); NaN if unknown."""
-    from ..env.registry import get_spec
-
     try:
         return get_spec(name.split("@")[0]).threshold
     except (ValueError, OSError):
@@ -175,7 +179,6 @@ def heatmap_panels(
         targets: ``"first"`` — its first evaluating env; ``"all"`` — its training env and every
             evaluating env.
     """
-    from ..env.parallel_env import GridParallelEnv
     from ..rl.evaluate import sb3_policy
     from ..rl.heatmap import action_map
     from ..rl.train import _check_space
@@ -415,8 +418,6 @@ def rliable_section(grouped: dict[str, dict[str, list[RunData]]]) -> list[str]:
 
 def _experiment_order(root: Path, names: list[str]) -> list[str]:
     """The sweep's spec order when ``root/spec.json`` is there, else alphabetical."""
-    import json
-
     spec = root / "spec.json"
     order: list[str] = []
     if spec.is_file():
@@ -449,8 +450,6 @@ def build_report(
         FileNotFoundError: no run directories under ``root``, or a ``heatmap_runs`` entry that
             is not a finished run.
     """
-    from .. import __version__
-
     root = Path(root)
     out = Path(out) if out is not None else root / "report"
     out.mkdir(parents=True, exist_ok=True)

@@ -30,6 +30,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ..env.registry import get_spec
+
 VALIDATION = "validation"
 
 # two-sided 95% Student-t critical values t_{0.975, df}, df = 1..30
@@ -221,8 +223,6 @@ def load_run(run_dir: str | Path, experiment: str | None = None) -> RunData:
         FileNotFoundError: no config.json.
         ValueError: unreadable files of a finished run.
     """
-    from ..env.registry import get_spec
-
     run_dir = Path(run_dir)
     config_file = run_dir / "config.json"
     if not config_file.is_file():

@@ -41,6 +41,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
+from ..env.registry import get_spec
 from ..rl.train import ALGOS, RunConfig
 
 TOP_KEYS = frozenset({"name", "description", "seeds", "defaults", "experiment", "method"})
@@ -340,8 +341,6 @@ def _config(
     if values.get("stop") is False:
         values["stop"] = None
     elif values.get("stop") == "env":
-        from ..env.registry import get_spec
-
         values["stop"] = get_spec(values["env"]).threshold
     elif values.get("stop") is not None:
         values["stop"] = float(values["stop"])

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import torch
 from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
@@ -42,8 +43,6 @@ def sb3_policy(model: Any) -> Policy:
     policy's public ``get_distribution``: ``predict``'s per-call space checks and reshapes cost
     ~35% of a 100-episode batch here. Making it puts the policy in evaluation mode.
     """
-    import torch
-
     policy = model.policy
     policy.set_training_mode(False)  # as predict() does; nothing trains while this is in use
     device = policy.device
@@ -134,9 +133,7 @@ def run_episodes(
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if options is not None and len(options) != episodes:
         raise ValueError(f"options has {len(options)} entries for {episodes} episodes")
-    import torch  # SB3 samples actions from torch's global generator
-
-    with torch.random.fork_rng(devices=[]):
+    with torch.random.fork_rng(devices=[]):  # SB3 samples actions from torch's global generator
         torch.random.default_generator.manual_seed(seed)
         return _play(policy, env_options, episodes, deterministic, seed, options)
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import inspect
 import json
 import math
 import os
@@ -32,7 +33,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
+from torch.distributions import Distribution
 
 from ..env.augment import Rad
 from ..env.crop import Composed, ObservationType, make_observation
@@ -220,10 +225,6 @@ class RunConfig:
 
 def _algo_parameters(algo: str) -> set[str]:
     """The keyword arguments an SB3 algorithm takes, less those a run sets itself."""
-    import inspect
-
-    from stable_baselines3 import A2C, PPO
-
     cls = {"ppo": PPO, "a2c": A2C}[algo]
     return set(inspect.signature(cls.__init__).parameters) - {
         "self",
@@ -245,8 +246,6 @@ def use_fused_adam(policy: Any) -> bool:
     before the first step. A2C's RMSprop has no fused kernel (its ``foreach`` variant measured no
     faster), so A2C keeps its optimizer.
     """
-    import torch
-
     optimizer = policy.optimizer
     if type(optimizer) is not torch.optim.Adam or optimizer.defaults.get("fused"):
         return False
@@ -265,8 +264,6 @@ def distribution_checks(enabled: bool) -> Iterator[None]:
     time here). Without them a diverging run still fails loudly: sampling from NaN logits raises
     in ``torch.multinomial`` during the next rollout (tested).
     """
-    from torch.distributions import Distribution
-
     previous = Distribution._validate_args
     Distribution.set_default_validate_args(enabled)
     try:
@@ -466,10 +463,6 @@ def train(
     Raises:
         ValueError: a bad config (naming the field).
     """
-    import torch
-    from stable_baselines3 import A2C, PPO
-    from stable_baselines3.common.logger import configure
-
     config.validate()
     run_dir = Path(run_dir)
     if is_finished(run_dir) and not force:
@@ -537,8 +530,6 @@ def load_run(run_dir: str | Path) -> tuple[RunConfig, Any]:
     Raises:
         FileNotFoundError: not a finished run directory.
     """
-    from stable_baselines3 import A2C, PPO
-
     run_dir = Path(run_dir)
     if not is_finished(run_dir):
         raise FileNotFoundError(f"{run_dir} is not a finished run (no 'done' marker)")

@@ -36,6 +36,7 @@ from stable_baselines3.common.vec_env import VecMonitor
 from supersuit.vector.sb3_vector_wrapper import SB3VecEnvWrapper
 
 from ..env.parallel_env import GridParallelEnv
+from .fastvec import NativeVecEnv
 
 
 class KeepEndedAgents(BaseParallelWrapper):
@@ -181,8 +182,6 @@ def make_vec_env(
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if backend == "native":
-        from .fastvec import NativeVecEnv
-
         native = NativeVecEnv(env_options, n_envs)
         if seed is not None:
             native.seed(seed)
