@@ -18,6 +18,7 @@ from .env.parallel_env import GridParallelEnv
 from .env.registry import get_spec, names
 from .env.render import ansi, coverage_rgb, layout_rgb, mosaic, rgb_array
 from .experiments import bench, report, sweep
+from .rl.choices import ALGOS, VEC_BACKENDS
 
 
 def _observation(text: str) -> Any:
@@ -244,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train one run with the paper's protocol")
     p.add_argument("--env", default="HoleyGrid", help="training env (name or layout file)")
     p.add_argument("--observation", type=_observation, default=None, help=OBS_HELP)
-    p.add_argument("--algo", choices=["ppo", "a2c"], default="ppo")
+    p.add_argument("--algo", choices=ALGOS, default="ppo")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=positive_int, default=1_000_000, help="step budget (default 1M)")
     p.add_argument(
@@ -278,7 +279,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--vec",
-        choices=["supersuit", "native"],
+        choices=VEC_BACKENDS,
         default="supersuit",
         help="vector env: supersuit's stack (reference) or the native one (same results, faster)",
     )

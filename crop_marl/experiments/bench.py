@@ -67,6 +67,7 @@ from ..env.grid import AGENT, free_cells
 from ..env.gym_env import GridEnv
 from ..env.parallel_env import GridParallelEnv
 from ..env.parallel_env import env as aec_env
+from ..rl.choices import VEC_BACKENDS as BACKENDS
 from . import sweep
 
 VIEWS = ("parallel", "aec", "gym")
@@ -76,7 +77,6 @@ MULTI_ENV = "HoleyGrid_4a"
 VEC_COPIES = 4
 EVAL_ENV = "Mazes7"
 EVAL_BUDGET = 200_000
-BACKENDS = ("supersuit", "native")  # crop_marl.rl.vec.BACKENDS, without importing SB3 for the CLI
 FAST = "native_fast_torch"  # the native vec env with RunConfig.fast_torch
 VEC_KEYS = {"supersuit": "supersuit_path", "native": "native"}
 

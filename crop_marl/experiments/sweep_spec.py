@@ -42,7 +42,8 @@ from pathlib import Path
 from typing import Any
 
 from ..env.registry import get_spec
-from ..rl.train import ALGOS, RunConfig
+from ..rl.choices import ALGOS
+from ..rl.train import RunConfig
 
 TOP_KEYS = frozenset({"name", "description", "seeds", "defaults", "experiment", "method"})
 SHARED_KEYS = frozenset(

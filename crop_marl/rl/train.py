@@ -37,16 +37,19 @@ import torch
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from torch.distributions import Distribution
 
 from ..env.augment import Rad
 from ..env.crop import Composed, ObservationType, make_observation
 from ..env.parallel_env import GridParallelEnv
 from ..env.registry import get_spec
+from .choices import ALGOS
 from .evaluate import EvalResult, run_episodes, sb3_policy
 from .vec import BACKENDS, make_vec_env
 
-ALGOS = ("ppo", "a2c")
+ALGORITHMS: dict[str, type[OnPolicyAlgorithm]] = dict(zip(ALGOS, (PPO, A2C), strict=True))
+"""The SB3 class of each ``RunConfig.algo``."""
 EVAL_SEED = 1_000_003
 """Evaluation episodes of a run with seed s reset with seeds EVAL_SEED·(s+1) + e."""
 
@@ -225,8 +228,7 @@ class RunConfig:
 
 def _algo_parameters(algo: str) -> set[str]:
     """The keyword arguments an SB3 algorithm takes, less those a run sets itself."""
-    cls = {"ppo": PPO, "a2c": A2C}[algo]
-    return set(inspect.signature(cls.__init__).parameters) - {
+    return set(inspect.signature(ALGORITHMS[algo].__init__).parameters) - {
         "self",
         "policy",
         "env",
@@ -487,8 +489,9 @@ def train(
     )
     torch.set_num_threads(config.threads)
     venv = make_vec_env(config.env_options(), config.n_envs, config.seed, backend=config.vec)
-    algo = {"ppo": PPO, "a2c": A2C}[config.algo]
-    model = algo("MlpPolicy", venv, seed=config.seed, device="cpu", verbose=0, **config.hyperparams)
+    model = ALGORITHMS[config.algo](
+        "MlpPolicy", venv, seed=config.seed, device="cpu", verbose=0, **config.hyperparams
+    )
     model.set_logger(configure(str(run_dir / "tb"), ["tensorboard"]))
     callback = ProtocolEval(config, run_dir, model.observation_space)
     with fast_torch_learning(model, config.fast_torch):
@@ -535,7 +538,7 @@ def load_run(run_dir: str | Path) -> tuple[RunConfig, Any]:
         raise FileNotFoundError(f"{run_dir} is not a finished run (no 'done' marker)")
     data = json.loads((run_dir / "config.json").read_text())
     config = RunConfig.from_json(data["config"])
-    model = {"ppo": PPO, "a2c": A2C}[config.algo].load(run_dir / "model.zip", device="cpu")
+    model = ALGORITHMS[config.algo].load(run_dir / "model.zip", device="cpu")
     return config, model
 
 

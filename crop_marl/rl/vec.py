@@ -36,6 +36,7 @@ from stable_baselines3.common.vec_env import VecMonitor
 from supersuit.vector.sb3_vector_wrapper import SB3VecEnvWrapper
 
 from ..env.parallel_env import GridParallelEnv
+from .choices import VEC_BACKENDS as BACKENDS
 from .fastvec import NativeVecEnv
 
 
@@ -156,11 +157,6 @@ class TeamMonitor(VecMonitor):
             self.episode_returns[group] = 0
             self.episode_lengths[group] = 0
         return obs, rewards, dones, new_infos
-
-
-BACKENDS = ("supersuit", "native")
-"""``supersuit``: the reference stack above. ``native``: :class:`crop_marl.rl.fastvec.NativeVecEnv`,
-the same slots, seeding, dones and infos without supersuit, several times faster."""
 
 
 def make_vec_env(

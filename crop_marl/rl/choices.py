@@ -1,0 +1,11 @@
+"""The names a run chooses between, importable without torch (the CLI offers them as choices)."""
+
+from __future__ import annotations
+
+ALGOS = ("ppo", "a2c")
+"""``RunConfig.algo``: SB3's PPO and A2C (the classes: ``crop_marl.rl.train.ALGORITHMS``)."""
+
+VEC_BACKENDS = ("supersuit", "native")
+"""``RunConfig.vec``: ``supersuit``, the reference stack of :mod:`crop_marl.rl.vec`; ``native``,
+:class:`crop_marl.rl.fastvec.NativeVecEnv`, the same slots, seeding, dones and infos without
+supersuit, several times faster."""
