@@ -41,11 +41,21 @@ import numpy as np
 from gymnasium.spaces import Box
 from numpy.typing import NDArray
 
-from .grid import AGENT, CODE_NAMES, CODES_BY_NAME, FIELD, GOAL, HOLE, MAX_CODE, MAX_SIDE, WALL
+from .grid import (
+    AGENT,
+    CODE_NAMES,
+    CODES_BY_NAME,
+    FIELD,
+    GOAL,
+    HOLE,
+    MAX_CODE,
+    MAX_SIDE,
+    MOVES,
+    WALL,
+)
 
 OBS_DTYPE = np.int8
 Pos = tuple[int, int]
-DEFAULT_MOVES: tuple[Pos, ...] = ((-1, 0), (0, 1), (1, 0), (0, -1))
 HOLEY_OBJECTS: tuple[int, ...] = (WALL, FIELD, GOAL, HOLE)
 OFFSET_BOUND = MAX_SIDE - 1
 
@@ -83,7 +93,7 @@ def radius(full_obs: NDArray[Any], rho: Pos = (2, 2), pos: Pos | None = None) ->
 
 
 def action(
-    full_obs: NDArray[Any], moves: Sequence[Pos] = DEFAULT_MOVES, pos: Pos | None = None
+    full_obs: NDArray[Any], moves: Sequence[Pos] = MOVES, pos: Pos | None = None
 ) -> NDArray[np.int8]:
     """(len(moves),) the codes of the cells each move leads to; beyond the grid is Wall."""
     r, c = locate_agent(full_obs) if pos is None else pos
@@ -241,7 +251,7 @@ class Radius(ObservationType):
 class Action(ObservationType):
     """Action CROP: the codes of the cells the moves μ lead to (paper: the four moves)."""
 
-    moves: tuple[Pos, ...] = DEFAULT_MOVES
+    moves: tuple[Pos, ...] = MOVES
     name: ClassVar[str] = "action"
     params: ClassVar[dict[str, str]] = {"moves": "list of (drow, dcol) pairs, default the 4 moves"}
 

@@ -23,13 +23,12 @@ from .grid import (
     GOAL_REWARD,
     HOLE,
     HOLE_REWARD,
+    MOVES,
     OTHER,
     STEP_REWARD,
     WALL,
     Layout,
 )
-
-DELTAS = ((-1, 0), (0, 1), (1, 0), (0, -1))
 
 MOVED, REACHED_GOAL, FELL_IN_HOLE, BLOCKED_BY_AGENT, BUMPED_WALL = range(5)
 """What happened to an agent in one step (:attr:`GridWorld.events`)."""
@@ -90,7 +89,7 @@ class GridWorld:
         events = self.events
         target: dict[int, tuple[int, int]] = {}
         for i in alive:
-            dr, dc = DELTAS[actions[i]]
+            dr, dc = MOVES[actions[i]]
             r, c = pos[i][0] + dr, pos[i][1] + dc
             if cells[r * cols + c] == WALL:
                 target[i], events[i] = pos[i], BUMPED_WALL
@@ -143,7 +142,7 @@ class GridWorld:
         if not self.alive[0]:
             return [0.0], [False], False
         (r, c) = self.positions[0]
-        dr, dc = DELTAS[action]
+        dr, dc = MOVES[action]
         nr, nc = r + dr, c + dc
         cell = self._cells[nr * self._cols + nc]
         self.t += 1

@@ -39,8 +39,10 @@ LEGEND: dict[str, int] = {"#": WALL, " ": FIELD, ".": FIELD, "A": AGENT, "G": GO
 """Layout characters. ``A`` marks a start cell (the cell itself is Field)."""
 CHARS: dict[int, str] = {WALL: "#", FIELD: " ", GOAL: "G", HOLE: "H"}
 
-ACTIONS: NDArray[np.int64] = np.array([(-1, 0), (0, 1), (1, 0), (0, -1)])
-"""Moves as (row, col) deltas: 0 Up, 1 Right, 2 Down, 3 Left."""
+MOVES: tuple[tuple[int, int], ...] = ((-1, 0), (0, 1), (1, 0), (0, -1))
+"""Each action's move as a (row, col) delta: 0 Up, 1 Right, 2 Down, 3 Left."""
+ACTIONS: NDArray[np.int64] = np.array(MOVES)
+"""(4, 2) :data:`MOVES` as an array, for indexing with an array of actions."""
 ACTION_NAMES = ("up", "right", "down", "left")
 
 STEP_REWARD, GOAL_REWARD, HOLE_REWARD = -1, 50, -50
@@ -184,7 +186,7 @@ def shortest_path(grid: NDArray[np.int8], start: tuple[int, int]) -> int | None:
         (r, c), d = queue.popleft()
         if grid[r, c] == GOAL:
             return d
-        for dr, dc in ACTIONS:
+        for dr, dc in MOVES:
             nr, nc = r + dr, c + dc
             if 0 <= nr < rows and 0 <= nc < cols and not seen[nr, nc]:
                 seen[nr, nc] = True
