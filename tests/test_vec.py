@@ -28,6 +28,7 @@ from stable_baselines3.common.vec_env import VecMonitor
 
 from crop_marl.env.parallel_env import GridParallelEnv
 from crop_marl.rl.evaluate import run_episodes
+from crop_marl.rl.seeding import ResetSeeds
 from crop_marl.rl.vec import KeepEndedAgents, SeededSB3VecEnv, TeamMonitor, make_vec_env
 
 UP, RIGHT, DOWN, LEFT = range(4)
@@ -164,6 +165,17 @@ def test_copy_i_is_reset_with_seed_plus_i_and_copies_differ() -> None:
 def test_unseeded_copies_still_draw_their_own_mazes() -> None:
     venv = make_vec_env({"env": "Mazes7", "observation": "radius"}, n_envs=4)
     assert len(set(layout_draws(venv, resets=8))) == 4
+
+
+def test_reset_seeds_applies_a_seed_once_and_draws_one_only_for_the_first_reset() -> None:
+    seeds = ResetSeeds(slots=3)
+    first = seeds.take()
+    assert isinstance(first, int)  # drawn from OS entropy
+    assert seeds.take() is None  # later resets go on with each copy's generator
+    assert seeds.seed(7) == [7, 8, 9]
+    assert seeds.take() == 7
+    assert seeds.take() is None
+    assert seeds.take(seed=3) == 3  # a reset's own seed wins
 
 
 def test_grid_env_copies_are_rebuilt_not_cloned() -> None:

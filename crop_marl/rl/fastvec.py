@@ -29,6 +29,7 @@ import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from ..env.parallel_env import GridParallelEnv
+from .seeding import ResetSeeds
 
 
 class NativeVecEnv(VecEnv):
@@ -54,25 +55,17 @@ class NativeVecEnv(VecEnv):
         self._dtype = space.dtype
         self._zeros = np.zeros(space.shape, dtype=space.dtype)
         self._actions: list[int] = []
-        self._next_seed: int | None = None
-        self._seeded_once = False
+        self._seeds = ResetSeeds(n_envs)
         self.reset_infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
 
     # -- seeding and reset --------------------------------------------------------------------
 
     def seed(self, seed: int | None = None) -> list[int | None]:
         """Remember ``seed`` for the next reset (copy k gets ``seed + k``); returns those seeds."""
-        if seed is None:
-            seed = int(np.random.SeedSequence().generate_state(1)[0] >> 1)
-        self._next_seed = int(seed)
-        return [self._next_seed + k for k in range(len(self.envs))]
+        return self._seeds.seed(seed)
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> np.ndarray:
-        if seed is not None:
-            self.seed(seed)
-        elif not self._seeded_once and self._next_seed is None:
-            self.seed(None)
-        base = self._next_seed
+        base = self._seeds.take(seed)
         obs = np.empty(self._shape, dtype=self._dtype)
         n, agents = self.n_agents, self.agents
         infos: list[dict[str, Any]] = []
@@ -82,7 +75,6 @@ class NativeVecEnv(VecEnv):
                 obs[k * n + j] = first[agent]
                 infos.append(reset_infos.get(agent, {}))
         self.reset_infos = infos
-        self._next_seed, self._seeded_once = None, True
         return obs
 
     # -- stepping -----------------------------------------------------------------------------

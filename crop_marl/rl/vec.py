@@ -38,6 +38,7 @@ from supersuit.vector.sb3_vector_wrapper import SB3VecEnvWrapper
 from ..env.parallel_env import GridParallelEnv
 from .choices import VEC_BACKENDS as BACKENDS
 from .fastvec import NativeVecEnv
+from .seeding import ResetSeeds
 
 
 class KeepEndedAgents(BaseParallelWrapper):
@@ -71,31 +72,22 @@ class KeepEndedAgents(BaseParallelWrapper):
 class SeededSB3VecEnv(SB3VecEnvWrapper):
     """supersuit's SB3 adapter with working seeding and truncation.
 
-    - ``seed(s)`` is remembered and applied at the next reset, copy i getting ``s + i``. Without a
-      seed the first reset still gives each copy its own seed (drawn from OS entropy), because
-      copies cloned from one env would otherwise share its random state.
+    - ``seed(s)`` is remembered and applied at the next reset, copy i getting ``s + i``; without
+      one the first reset draws a seed from OS entropy (:class:`~crop_marl.rl.seeding.ResetSeeds`).
     - Every step sets ``info["TimeLimit.truncated"]`` for slots cut by the step limit (and not
       terminated), so SB3 bootstraps from ``info["terminal_observation"]``.
     """
 
     def __init__(self, venv: Any):
         super().__init__(venv)
-        self._next_seed: int | None = None
-        self._seeded_once = False
+        self._seeds = ResetSeeds(self.num_envs)
 
     def seed(self, seed: int | None = None) -> list[int | None]:
-        if seed is None:
-            seed = int(np.random.SeedSequence().generate_state(1)[0] >> 1)
-        self._next_seed = int(seed)
-        return [self._next_seed + i for i in range(self.num_envs)]
+        return self._seeds.seed(seed)
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
-        if seed is not None:
-            self.seed(seed)
-        elif not self._seeded_once and self._next_seed is None:
-            self.seed(None)
-        observations, self.reset_infos = self.venv.reset(seed=self._next_seed, options=options)
-        self._next_seed, self._seeded_once = None, True
+        base = self._seeds.take(seed)
+        observations, self.reset_infos = self.venv.reset(seed=base, options=options)
         return observations
 
     def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
