@@ -7,6 +7,7 @@ generator it is given, and turns the engine's state into each agent's observatio
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import lru_cache
 from typing import Any
 
@@ -20,6 +21,7 @@ from .grid import OTHER, Layout, extra_starts, free_cells, shortest_path
 from .registry import EnvSpec, get_spec
 
 MAX_STEPS_LIMIT = 100_000
+_FIRST = [0]  # the one agent of a one-agent env, still acting (never mutated)
 
 
 @lru_cache(maxsize=256)
@@ -100,12 +102,17 @@ class GridCore:
         self._memo_base: NDArray[np.int8] | None = None
         self._memo: dict[tuple[int, int], NDArray[Any]] = {}
 
-    def reset(self, rng: np.random.Generator, options: dict[str, Any] | None = None) -> None:
-        """Draw a layout (from a pool) and start cells, and start a new episode.
+    def reset(
+        self, rng: np.random.Generator, options: dict[str, Any] | None = None
+    ) -> list[NDArray[Any]]:
+        """Draw a layout (from a pool) and start cells, start a new episode, and observe it.
 
         Options:
             layout_index: which layout of the pool (default: drawn from ``rng``).
             starts: (n_agents, 2) start cells, overriding the default and ``random_start``.
+
+        Returns:
+            Every agent's first observation, in agent order (drawn from ``rng`` in that order).
         """
         options = options or {}  # other keys are ignored, as PettingZoo's API test expects
         if "layout_index" in options:
@@ -121,6 +128,45 @@ class GridCore:
         else:
             starts = _starts(layout, self.n_agents)
         self.world.reset(layout, starts)
+        return [self.observe(i, rng) for i in range(self.n_agents)]
+
+    def step(
+        self,
+        actions: Sequence[int],
+        acting: Sequence[int],
+        rng: np.random.Generator,
+        observe_last: bool = True,
+    ) -> tuple[list[float], list[bool], bool, list[int], list[NDArray[Any]]]:
+        """One step of the episode: the joint action, then what each agent that acted sees.
+
+        The one step rule of every view and of evaluation: the engine applies the joint action;
+        an agent stops acting once it terminated or the step limit cut the episode; every agent
+        that acted is observed, in agent order (a stochastic observation draws from ``rng`` in
+        that order), also on the step that ended it (its last observation).
+
+        Args:
+            actions: one action per agent; entries of agents not acting are ignored.
+            acting: the agents acting in this step, in agent order.
+            rng: the episode's generator.
+            observe_last: observe the agents also when the episode has just ended (the views
+                return those last observations; evaluation does not need them).
+
+        Returns:
+            (rewards, terminated, truncated, still_acting, observations): per-agent rewards and
+            terminations, whether the step limit cut the episode, the agents of ``acting`` that
+            act next, and the observations of the agents of ``acting``, in that order (empty when
+            the episode ended and not ``observe_last``).
+        """
+        rewards, terminated, truncated = self.world.step(actions)
+        observe = self.observe
+        if self.n_agents == 1:  # the common case, without comprehensions (a view's hot path)
+            if terminated[0] or truncated:
+                seen = [observe(0, rng)] if observe_last else []
+                return rewards, terminated, truncated, [], seen
+            return rewards, terminated, truncated, _FIRST, [observe(0, rng)]
+        left = [i for i in acting if not (terminated[i] or truncated)]
+        seen = [observe(i, rng) for i in acting] if left or observe_last else []
+        return rewards, terminated, truncated, left, seen
 
     def _check_starts(self, layout: Layout, starts: Any) -> NDArray[np.int64]:
         arr = np.asarray(starts)

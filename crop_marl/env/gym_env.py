@@ -27,6 +27,7 @@ from .parallel_env import RENDER_MODES
 from .registry import EnvSpec
 
 NAMESPACE = "crop_marl"
+_ONE_AGENT = (0,)  # who acts in step()
 
 
 class GridEnv(gymnasium.Env):
@@ -52,12 +53,14 @@ class GridEnv(gymnasium.Env):
         self.observation_space = self.core.observation_space
         self.action_space = Discrete(4)
         self._finished = True
+        self._rng: np.random.Generator | None = None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        self.core.reset(self.np_random, options)
+        self._rng = self.np_random  # this episode's generator, read once (the property costs)
+        (first,) = self.core.reset(self._rng, options)
         self._finished = False
-        return self.core.observe(0, self.np_random), {}
+        return first, {}
 
     def step(self, action: Any):
         if self._finished:
@@ -67,11 +70,10 @@ class GridEnv(gymnasium.Env):
         if not (isinstance(a, (int, np.integer)) and 0 <= a < 4):
             raise ValueError(f"action must be an integer in 0..3, got {action!r}")
         core = self.core
-        rewards, terms, truncated = core.world.step((int(a),))
+        rewards, terms, truncated, _, seen = core.step((int(a),), _ONE_AGENT, self._rng)
         terminated = terms[0]
         self._finished = terminated or truncated
-        obs = core.observe(0, self._np_random)  # set by reset(); the property costs ~4% here
-        return obs, rewards[0], terminated, truncated, core.info(0, terminated, truncated)
+        return seen[0], rewards[0], terminated, truncated, core.info(0, terminated, truncated)
 
     def render(self) -> str | np.ndarray | None:
         if self.render_mode == "ansi":

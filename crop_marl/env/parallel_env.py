@@ -102,6 +102,7 @@ class GridParallelEnv(ParallelEnv, EzPickle):
         self.metadata = {**self.metadata, "name": env_id_name(core.spec.name)}
         self.possible_agents = [f"agent_{i}" for i in range(core.n_agents)]
         self.agents: list[str] = []
+        self._acting: list[int] = []
         self.agent_index = {a: i for i, a in enumerate(self.possible_agents)}
         self._obs_space = core.observation_space
         self._act_space = Discrete(4)
@@ -122,16 +123,15 @@ class GridParallelEnv(ParallelEnv, EzPickle):
     ) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
         if seed is not None or self._np_random is None:
             self._np_random, _ = seeding.np_random(seed)
-        self.core.reset(self._np_random, options)
+        first = self.core.reset(self._np_random, options)
         self.agents = self.possible_agents[:]
-        observe, rng = self.core.observe, self._np_random
-        obs = {a: observe(i, rng) for i, a in enumerate(self.agents)}
-        return obs, {a: {} for a in self.agents}
+        self._acting = list(range(self.core.n_agents))  # self.agents as indices
+        return dict(zip(self.agents, first, strict=True)), {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, Any]):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode: call reset() first")
-        core, world, index = self.core, self.core.world, self.agent_index
+        core, index = self.core, self.agent_index
         acting = self.agents
         joint = [0] * core.n_agents
         for agent in acting:
@@ -143,17 +143,18 @@ class GridParallelEnv(ParallelEnv, EzPickle):
             if not (isinstance(v, (int, np.integer)) and 0 <= v < 4):
                 raise ValueError(f"action for {agent} must be an integer in 0..3, got {a!r}")
             joint[index[agent]] = int(v)
-        rewards, terms, truncated = world.step(joint)
-        rng = self._np_random
+        rewards, terms, truncated, left, seen = core.step(joint, self._acting, self._np_random)
         obs, rew, term, trunc, infos = {}, {}, {}, {}, {}
-        for agent in acting:
+        for k, agent in enumerate(acting):
             i = index[agent]
-            obs[agent] = core.observe(i, rng)
+            obs[agent] = seen[k]
             rew[agent] = rewards[i]
             term[agent] = terms[i]
             trunc[agent] = truncated and not terms[i]
             infos[agent] = core.info(i, terms[i], trunc[agent])
-        self.agents = [a for a in acting if not (term[a] or trunc[a])]
+        if len(left) != len(acting):
+            self.agents = [self.possible_agents[i] for i in left]
+        self._acting = left
         return obs, rew, term, trunc, infos
 
     def render(self) -> str | np.ndarray | None:

@@ -158,11 +158,9 @@ class _Episode:
 def _start(core: GridCore, e: int, seed: int, options: list[dict[str, Any]] | None) -> _Episode:
     """Reset ``core`` for episode ``e`` exactly as ``GridParallelEnv.reset(seed=seed + e)``."""
     rng, _ = seeding.np_random(seed + e)
-    core.reset(rng, None if options is None else options[e])
+    obs = core.reset(rng, None if options is None else options[e])
     n = core.n_agents
-    agents = list(range(n))
-    obs = [core.observe(i, rng) for i in agents]
-    return _Episode(e, core, rng, agents, obs, [0.0] * n, [False] * n, [False] * n)
+    return _Episode(e, core, rng, list(range(n)), obs, [0.0] * n, [False] * n, [False] * n)
 
 
 def _cores(env_options: dict[str, Any], count: int) -> list[GridCore]:
@@ -214,14 +212,16 @@ def _play(
         k = 0
         going_on, started = [], []  # the next batch: episodes going on, then those just begun
         for ep in running:
-            core, world, acting = ep.core, ep.core.world, ep.acting
+            core, acting = ep.core, ep.acting
             joint = [0] * n_agents
             for i in acting:
                 joint[i] = int(actions[k])
                 k += 1
-            rewards, terminated, truncated = world.step(joint)
+            rewards, terminated, _, left, seen = core.step(
+                joint, acting, ep.rng, observe_last=False
+            )
             ep.length += 1
-            events = world.events
+            events = core.world.events
             for i in acting:
                 ep.returns[i] += rewards[i]
                 if terminated[i]:
@@ -229,12 +229,9 @@ def _play(
                     ep.holes[i] = events[i] == FELL_IN_HOLE
                 elif events[i] == BLOCKED_BY_AGENT:
                     ep.collisions += 1
-            left = [i for i in acting if not (terminated[i] or truncated)]
             if left:
-                # observe every agent that acted, as the env's step does: a stochastic
-                # observation (RAD) then draws from the generator in the same order
-                seen = {i: core.observe(i, ep.rng) for i in acting}
-                ep.acting, ep.obs = left, [seen[i] for i in left]
+                ep.acting = left
+                ep.obs = seen if len(left) == len(acting) else [seen[acting.index(i)] for i in left]
                 going_on.append(ep)
                 continue
             e = ep.index
