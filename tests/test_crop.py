@@ -26,6 +26,8 @@ Maze7::
 
 from __future__ import annotations
 
+import json
+
 import gymnasium
 import numpy as np
 import pytest
@@ -44,6 +46,7 @@ from crop_marl.env.crop import (
     locate_agent,
     make_observation,
     object_offsets,
+    observation_params,
     parse_observation_arg,
     radius,
 )
@@ -382,6 +385,36 @@ def test_make_observation_accepts_every_form():
     assert moves.moves == ((-1, 0), (1, 0))
     assert make_observation("rad").describe().startswith("rad(")
     assert make_observation("radius+action").describe() == "radius(rho=2,2)+action"
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [
+        "full",
+        "radius:rho=3",
+        "action:moves=(1,0),(0,1)",
+        "object:eta=2",
+        "object:objects=wall,goal",
+        "rad:crop=0.9;augment=false",
+        "radius+object",
+    ],
+)
+def test_observation_params_are_json_that_make_observation_turns_back(spec):
+    obs = make_observation(parse_observation_arg(spec)).for_env(frozenset({WALL, FIELD, GOAL}))
+    params = observation_params(obs)
+    assert make_observation(json.loads(json.dumps(params))) == obs
+    parts = params if isinstance(params, list) else [params]
+    assert [p["type"] for p in parts] == spec.split(":")[0].split("+")
+
+
+def test_observation_params_name_object_types_and_fill_in_defaults():
+    bound = make_observation("object").for_env(frozenset({WALL, FIELD, GOAL, HOLE}))
+    assert observation_params(bound) == {
+        "type": "object",
+        "eta": 1,
+        "objects": ["wall", "field", "goal", "hole"],
+    }
+    assert observation_params(make_observation("radius")) == {"type": "radius", "rho": [2, 2]}
 
 
 @pytest.mark.parametrize(

@@ -6,16 +6,23 @@ and then work only from their directories.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from crop_marl.cli import main
-from crop_marl.experiments.report import build_report
+from crop_marl.experiments.report import (
+    build_report,
+    methods_section,
+    observation_parts,
+    target_threshold,
+)
 from crop_marl.experiments.results import (
     RunData,
     held_curves,
@@ -180,7 +187,11 @@ def test_report_has_every_figure_and_table(sweep_dir, tmp_path):
     assert "![action heatmaps of HoleyGrid](heatmaps_HoleyGrid.png)" in md
     assert "hold their last value" in md  # the caption says how early stops are averaged
     assert "`radius(rho=2,2)`" in md and "n_steps" in md
-    assert "rliable" in md
+    statistics = md.split("## Aggregate statistics", 1)[1]
+    if importlib.util.find_spec("rliable") is None:
+        assert statistics.lstrip().startswith("*rliable is not installed")
+    else:
+        assert statistics.lstrip().startswith("IQM of final returns")
 
 
 def test_report_default_folder_and_unfinished_and_failed_runs(sweep_dir, tmp_path):
@@ -251,6 +262,56 @@ def test_rliable_statistics_when_it_is_installed(sweep_dir, monkeypatch):
     assert calls and calls[0] == {"full-ppo": (2, 1), "radius-ppo": (2, 1)}  # (seeds, tasks)
     assert any(line.startswith("- HoleyGrid, validation: full-ppo ") for line in lines)
     assert any("HoleyGridShift" in line and "[" in line for line in lines)
+
+
+def _old_format(root: Path) -> Path:
+    """A copy of the runs under ``root`` as the code before config.json's recorded facts wrote
+    them (no ``targets``, no ``observation_params``)."""
+    old = root.parent / f"{root.name}-old-format"
+    shutil.copytree(root, old)
+    for config_file in old.rglob("config.json"):
+        data = json.loads(config_file.read_text())
+        del data["targets"], data["observation_params"]
+        config_file.write_text(json.dumps(data))
+    return old
+
+
+def test_report_reads_recorded_facts_and_still_reads_runs_without_them(sweep_dir, tmp_path):
+    root = tmp_path / "runs"
+    shutil.copytree(sweep_dir, root)
+    old = _old_format(root)
+    new_runs, _ = load_runs(root)
+    old_runs, _ = load_runs(old)
+    assert all(r.targets and r.observation_params for r in new_runs)
+    assert not any(r.targets or r.observation_params for r in old_runs)
+    # the same figures from the facts and from the fallback
+    for label in ("HoleyGridShift", "HoleyGridTarget"):
+        assert target_threshold(new_runs, label) == target_threshold(old_runs, label) == 38
+    assert methods_section(new_runs) == methods_section(old_runs)
+    new_md = build_report(root, tmp_path / "new", heatmaps=False).read_text()
+    old_md = build_report(old, tmp_path / "old", heatmaps=False).read_text()
+    assert new_md.split("## Methods")[1] == old_md.split("## Methods")[1]
+    # what is recorded is what is read: a changed fact shows, the registry is not asked
+    for run in new_runs:
+        run.targets["HoleyGridShift"]["threshold"] = 12.5
+    assert target_threshold(new_runs, "HoleyGridShift") == 12.5
+
+
+def test_methods_read_the_observation_parameters_and_parse_older_descriptions():
+    def run(observation: str, params: Any = None) -> RunData:
+        return RunData("e", "object-ppo", 0, "HoleyGrid", {}, observation=observation,
+                       observation_params=params)  # fmt: skip
+
+    recorded = [{"type": "radius", "rho": [2, 2]}, {"type": "object", "eta": 3, "objects": []}]
+    assert observation_parts(run("radius(rho=2,2)+object(eta=1,objects=wall)", recorded)) == (
+        recorded
+    )
+    assert "Object η = 3" in methods_section([run("anything", recorded)])[0]
+    older = run("radius(rho=2,2)+object(eta=2,objects=wall/goal)")
+    assert observation_parts(older) == [{"type": "radius"}, {"type": "object", "eta": 2}]
+    assert "Object η = 2" in methods_section([older])[0]
+    rad = run("rad(crop=0.84,cutout=0.04-0.24)[unaugmented]")
+    assert "RAD evaluated on" in methods_section([rad])[0]
 
 
 def test_report_cli_errors(tmp_path, capsys):

@@ -20,6 +20,8 @@ from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.logger import Logger
 
 import crop_marl.rl.train as train_module
+from crop_marl.env.crop import make_observation
+from crop_marl.env.registry import get_spec
 from crop_marl.rl.train import (
     EvalTarget,
     ProtocolEval,
@@ -29,6 +31,7 @@ from crop_marl.rl.train import (
     fast_torch_learning,
     is_finished,
     load_run,
+    resolve_target,
     train,
     use_fused_adam,
 )
@@ -114,6 +117,49 @@ def test_run_directory_contents(radius_run: dict[str, Any]) -> None:
     assert same_json(summary, radius_run["summary"])
     config, model = load_run(run_dir)
     assert config == radius_run["config"] and model.num_timesteps == summary["steps"]
+
+
+def test_config_json_records_the_resolved_targets_and_observation(
+    radius_run: dict[str, Any],
+) -> None:
+    """What reports read instead of re-deriving it: each target's env, bar and protocol."""
+    saved = json.loads((radius_run["dir"] / "config.json").read_text())
+    targets = {t["label"]: t for t in saved["targets"]}
+    assert list(targets) == ["validation", "HoleyGridShift", "HoleyGridTarget"]
+    columns = {k.split("/")[0] for k in read_metrics(radius_run["dir"])[0] if "/" in k}
+    assert columns == set(targets)
+    validation = targets["validation"]
+    assert validation["env"] == "HoleyGrid" and validation["threshold"] == 40
+    assert validation["threshold"] == radius_run["summary"]["threshold"]
+    shift = targets["HoleyGridShift"]
+    assert shift["threshold"] == get_spec("HoleyGridShift").threshold == 38
+    assert (shift["episodes"], shift["deterministic"], shift["is_pool"]) == (1, True, False)
+    assert (shift["n_agents"], shift["max_steps"]) == (1, 100)
+    assert saved["observation_params"] == {"type": "radius", "rho": [2, 2]}
+    assert make_observation(saved["observation_params"]) == make_observation("radius")
+    assert shift["observation_params"] == saved["observation_params"]
+
+
+def test_resolve_target_gives_the_run_protocol_and_the_envs_own() -> None:
+    config = RunConfig(env="Maze7", observation="object", eval_episodes=5)
+    validation = resolve_target(config)
+    assert validation.label == "validation" and validation.options == config.env_options()
+    pool = resolve_target(config, "Mazes7")
+    assert (
+        pool.label == "Mazes7" and pool.is_pool and pool.threshold == get_spec("Mazes7").threshold
+    )
+    assert (pool.episodes, pool.deterministic) == (5, False)  # the run's override
+    assert (pool.protocol.episodes, pool.protocol.deterministic) == (100, False)  # the env's
+    # Object's types are the env's: a maze has no holes, so three types, bound per target
+    assert (
+        pool.observation.types == validation.observation.types and len(pool.observation.types) == 3
+    )
+    holey = resolve_target(config, "HoleyGrid:n_agents=2")
+    assert holey.label == "HoleyGrid@2a" and holey.n_agents == 2
+    assert holey.unfit(pool.observation_space) == (
+        "HoleyGrid@2a: observation shape (5, 2) != the policy's (3, 2)"
+    )
+    assert pool.unfit(validation.observation_space) is None
 
 
 def test_done_is_written_last(radius_run: dict[str, Any]) -> None:

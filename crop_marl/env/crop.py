@@ -33,7 +33,7 @@ type from a name, a dict of parameters or a list (a composition).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from functools import lru_cache
 from typing import Any, ClassVar
 
@@ -498,3 +498,34 @@ def _parse_scalar(text: str) -> Any:
         return float(text)
     except ValueError:
         return text
+
+
+def observation_params(obs: ObservationType) -> dict[str, Any] | list[Any]:
+    """An observation type as JSON-ready data that :func:`make_observation` turns back into it.
+
+    ``{"type": name, <parameter>: value, ...}`` with every parameter (defaults included, Object's
+    types by name); a composition is the list of its parts. Runs record it (config.json) so that
+    reports read the parameters instead of parsing :meth:`ObservationType.describe`.
+
+    Example:
+        >>> observation_params(make_observation("object:eta=2").for_env(frozenset({0, 1, 3})))
+        {'type': 'object', 'eta': 2, 'objects': ['wall', 'field', 'goal']}
+    """
+    if isinstance(obs, Composed):
+        return [observation_params(p) for p in obs.parts]
+    params: dict[str, Any] = {"type": obs.name}
+    for f in fields(obs):  # type: ignore[arg-type]
+        value = getattr(obs, f.name)
+        if isinstance(obs, Object) and f.name == "objects" and value is not None:
+            value = [CODE_NAMES[c] for c in value]
+        params[f.name] = _plain(value)
+    return params
+
+
+def _plain(value: Any) -> Any:
+    """Tuples (and numpy scalars) as JSON holds them: lists and Python numbers."""
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value

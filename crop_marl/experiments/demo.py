@@ -11,7 +11,7 @@ from pathlib import Path
 
 from ..rl.evaluate import sb3_policy
 from ..rl.heatmap import action_map, save_action_maps
-from ..rl.train import EvalTarget, RunConfig, evaluate_run, load_run, train
+from ..rl.train import RunConfig, evaluate_run, load_run, resolve_target, train
 
 METHODS = (("radius", "Radius CROP"), ("full", "Full Observation"))
 SHIFT = "HoleyGridShift"
@@ -33,7 +33,7 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200_000) -> list[dict]:
         shift = evaluate_run(run_dir, SHIFT)
         rows.append((title, summary, shift))
         run_config, model = load_run(run_dir)
-        options = run_config.target_options(EvalTarget(SHIFT))
+        options = resolve_target(run_config, SHIFT).options
         panels.append((f"{title} on {SHIFT}", options, action_map(sb3_policy(model), options)))
 
     table = Table(

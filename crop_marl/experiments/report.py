@@ -30,7 +30,6 @@ import numpy as np
 # The CLI imports this module for every command and the rl layer imports torch, so
 # imports from crop_marl.rl stay inside the functions that train or load a model.
 from .. import __version__
-from ..env.parallel_env import GridParallelEnv
 from ..env.registry import get_spec
 from .claims import ALL_METHODS, ClaimResult, check_all
 from .results import (
@@ -89,12 +88,44 @@ def eval_labels(methods: dict[str, list[RunData]]) -> list[str]:
     return labels
 
 
+def target_threshold(runs: Sequence[RunData], label: str) -> float:
+    """The solved bar of the env ``label`` as the runs recorded it (config.json's ``targets``)."""
+    for run in runs:
+        if label in run.targets:
+            return float(run.targets[label]["threshold"])
+    return env_threshold(label)
+
+
 def env_threshold(name: str) -> float:
-    """The registry's solved bar for an eval label (``Maze7``, ``HoleyGrid@4a``); NaN if unknown."""
+    """Fallback for runs written before config.json recorded its targets (a sweep in that format
+    may still be running): the registry's solved bar for an eval label (``Maze7``,
+    ``HoleyGrid@4a``) parsed back into its env; NaN if unknown."""
     try:
         return get_spec(name.split("@")[0]).threshold
     except (ValueError, OSError):
         return math.nan
+
+
+def observation_parts(run: RunData) -> list[dict[str, Any]]:
+    """The run's training observation as parameters, one dict per part (``{"type": ...}``)."""
+    params = run.observation_params
+    if params is None:
+        return _parts_from_description(run.observation)
+    return params if isinstance(params, list) else [params]
+
+
+def _parts_from_description(text: str) -> list[dict[str, Any]]:
+    """Fallback for runs written before config.json recorded ``observation_params`` (a sweep in
+    that format may still be running): each part's type, and Object's η, parsed back from the
+    ``describe()`` text (``radius(rho=2,2)+object(eta=2,objects=wall/goal)``)."""
+    parts: list[dict[str, Any]] = []
+    for piece in filter(None, text.split("+")):  # no part's description holds a '+'
+        part: dict[str, Any] = {"type": piece.split("(", 1)[0]}
+        eta = re.search(r"\beta=(\d+)", piece)
+        if eta:
+            part["eta"] = int(eta.group(1))
+        parts.append(part)
+    return parts
 
 
 # -- figures ------------------------------------------------------------------------------------
@@ -146,7 +177,7 @@ def plot_curves(experiment: str, methods: dict[str, list[RunData]], path: Path) 
             )
             if len(curves) > 1:
                 ax.fill_between(grid, mean - half, mean + half, color=colours[m], alpha=0.18, lw=0)
-        threshold = runs[0].threshold if panel == VALIDATION else env_threshold(panel)
+        threshold = runs[0].threshold if panel == VALIDATION else target_threshold(runs, panel)
         if math.isfinite(threshold):
             ax.axhline(threshold, color="k", ls=":", lw=1)
             low, high = ax.get_ylim()
@@ -181,27 +212,26 @@ def heatmap_panels(
     """
     from ..rl.evaluate import sb3_policy
     from ..rl.heatmap import action_map
-    from ..rl.train import _check_space
     from ..rl.train import load_run as load_model
+    from ..rl.train import resolve_target
 
     assert run.run_dir is not None
     config, model = load_model(run.run_dir)
-    envs: list[tuple[str, dict[str, Any]]] = []
+    envs: list[tuple[str, Any]] = []
     if targets == "all":
-        envs.append((f"{config.env} (training)", config.env_options()))
+        envs.append((f"{config.env} (training)", resolve_target(config)))
     chosen = config.targets() if targets == "all" else config.targets()[:1]
-    envs += [(t.label, config.target_options(t)) for t in chosen]
+    envs += [(t.label, resolve_target(config, t)) for t in chosen]
     policy = sb3_policy(model)
     panels, notes = [], []
-    for name, options in envs:
-        space = GridParallelEnv(**options).core.observation_space
-        reason = _check_space(model.observation_space, space, name)
+    for name, target in envs:
+        reason = target.unfit(model.observation_space)
         if reason:
             notes.append(f"{run.run_dir.name} not drawn on {name}: {reason}")
             continue
-        pool = GridParallelEnv(**options).core.spec.is_pool
-        title = f"{label(run.method)} s{run.seed} on {name}" + (" (layout 0)" if pool else "")
-        panels.append((title, options, action_map(policy, options, layout_index=0)))
+        title = f"{label(run.method)} s{run.seed} on {name}"
+        title += " (layout 0)" if target.is_pool else ""
+        panels.append((title, target.options, action_map(policy, target.options, layout_index=0)))
     return panels, notes
 
 
@@ -358,10 +388,11 @@ def methods_section(runs: list[RunData]) -> list[str]:
         rs = by_method[m]
         obs = sorted({r.observation for r in rs})
         text = f"- **{label(m)}** (`{m}`): {'; '.join(f'`{o}`' for o in obs)}"
-        etas = sorted({int(x) for o in obs for x in re.findall(r"object\(eta=(\d+)", o)})
+        parts = [p for r in rs for p in observation_parts(r)]
+        etas = sorted({int(p["eta"]) for p in parts if p["type"] == "object"})
         if etas:
             text += f" — Object η = {', '.join(map(str, etas))}"
-        if any(re.search(r"(^|\+)rad\(", o) for o in obs):
+        if any(p["type"] == "rad" for p in parts):
             aug = sorted({r.rad_eval_augment for r in rs})
             text += " — RAD evaluated on " + " and ".join(
                 "augmented observations (as the paper's code)" if a else "the plain grid"

@@ -90,6 +90,10 @@ class RunData:
         stop: its early-stop return (None: no early stop).
         eval_labels: the evaluating envs it was evaluated on, in order.
         observation: the observation's description (``object(eta=1,objects=...)``).
+        observation_params: the training observation as data (``crop.observation_params``);
+            None for runs written before config.json recorded it.
+        targets: label → what config.json recorded about each env the run is evaluated on
+            (``validation`` included: env, threshold, episodes, ...); empty for older runs.
         rad_eval_augment: whether RAD observations were augmented in evaluation.
         threshold: the training env's "solved" bar.
         finished: it has its ``done`` marker.
@@ -108,6 +112,8 @@ class RunData:
     stop: float | None = None
     eval_labels: tuple[str, ...] = ()
     observation: str = ""
+    observation_params: Any = None
+    targets: dict[str, dict[str, Any]] = field(default_factory=dict)
     rad_eval_augment: bool = True
     threshold: float = math.nan
     finished: bool = True
@@ -241,8 +247,11 @@ def load_run(run_dir: str | Path, experiment: str | None = None) -> RunData:
     labels = tuple(
         k[: -len("/return")] for k in metrics if k.endswith("/return") and k != ret(VALIDATION)
     )
-    threshold = summary.get("threshold")
+    targets = {t["label"]: t for t in data.get("targets", [])}
+    threshold = summary.get("threshold", targets.get(VALIDATION, {}).get("threshold"))
     if threshold is None:
+        # Fallback for unfinished runs written before config.json recorded its targets (a sweep
+        # in that format may still be running): the registry's bar for the training env.
         try:
             threshold = get_spec(config["env"]).threshold
         except ValueError:
@@ -263,6 +272,8 @@ def load_run(run_dir: str | Path, experiment: str | None = None) -> RunData:
         stop=None if stop is None else float(stop),
         eval_labels=labels,
         observation=str(data.get("observation", "")),
+        observation_params=data.get("observation_params"),
+        targets=targets,
         rad_eval_augment=bool(config.get("rad_eval_augment", True)),
         threshold=float(threshold),
         finished=finished,

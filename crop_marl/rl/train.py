@@ -41,9 +41,9 @@ from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from torch.distributions import Distribution
 
 from ..env.augment import Rad
-from ..env.crop import Composed, ObservationType, make_observation
-from ..env.parallel_env import GridParallelEnv
-from ..env.registry import get_spec
+from ..env.core import GridCore
+from ..env.crop import Composed, ObservationType, make_observation, observation_params
+from ..env.registry import Protocol, get_spec
 from .choices import ALGOS
 from .evaluate import EvalResult, run_episodes, sb3_policy
 from .vec import BACKENDS, make_vec_env
@@ -328,25 +328,108 @@ def is_finished(run_dir: str | Path) -> bool:
     return (Path(run_dir) / "done").is_file()
 
 
-@dataclass
-class _Target:
+VALIDATION = "validation"
+"""The label of the training env's evaluations (metrics columns ``validation/...``)."""
+
+
+@dataclass(frozen=True)
+class ResolvedTarget:
+    """An env a run is evaluated on, resolved once (:func:`resolve_target`).
+
+    Attributes:
+        label: ``validation`` for the training env, else the target's label (``HoleyGrid@4a``).
+        options: the env's keyword arguments (as :func:`~crop_marl.rl.evaluate.run_episodes`
+            and ``GridParallelEnv`` take them).
+        protocol: the env's own evaluation protocol (the registry's).
+        episodes, deterministic: the run's protocol on it: the config's overrides, else the env's.
+        threshold: the env's solved bar (a pool's: the mean over its layouts).
+        n_agents, max_steps: the env's agent count and step limit, defaults filled in.
+        is_pool: the env draws its layout from a pool.
+        observation: the observation type, its env-dependent defaults filled in.
+        observation_space: what a policy acting on the env must take.
+    """
+
     label: str
     options: dict[str, Any]
+    protocol: Protocol
     episodes: int
     deterministic: bool
-    seed: int
+    threshold: float
+    n_agents: int
+    max_steps: int
+    is_pool: bool
+    observation: ObservationType
+    observation_space: Any
+
+    def unfit(self, model_space: Any) -> str | None:
+        """None when a policy for ``model_space`` can act on this env, else the reason."""
+        space = self.observation_space
+        if model_space.shape != space.shape:
+            return (
+                f"{self.label}: observation shape {space.shape} != the policy's {model_space.shape}"
+            )
+        if not (
+            np.array_equal(model_space.low, space.low)
+            and np.array_equal(model_space.high, space.high)
+        ):
+            return f"{self.label}: observation bounds differ from the policy's"
+        return None
+
+    def to_json(self) -> dict[str, Any]:
+        """The facts config.json records about it (``targets``), for reports to read back."""
+        return {
+            "label": self.label,
+            "env": str(self.options["env"]),
+            "n_agents": self.n_agents,
+            "random_start": bool(self.options["random_start"]),
+            "max_steps": self.max_steps,
+            "threshold": self.threshold,
+            "episodes": self.episodes,
+            "deterministic": self.deterministic,
+            "is_pool": self.is_pool,
+            "observation": self.observation.describe(),
+            "observation_params": observation_params(self.observation),
+        }
 
 
-def _check_space(model_space: Any, env_space: Any, label: str) -> str | None:
-    """None when a policy for ``model_space`` can act on ``env_space``, else the reason."""
-    if model_space.shape != env_space.shape:
-        return f"{label}: observation shape {env_space.shape} != the policy's {model_space.shape}"
-    if not (
-        np.array_equal(model_space.low, env_space.low)
-        and np.array_equal(model_space.high, env_space.high)
-    ):
-        return f"{label}: observation bounds differ from the policy's"
-    return None
+def resolve_target(
+    config: RunConfig, target: str | dict[str, Any] | EvalTarget | None = None
+) -> ResolvedTarget:
+    """The env ``target`` of ``config``'s run with its options, protocol, threshold and spaces.
+
+    Args:
+        target: an evaluating env (what :meth:`EvalTarget.parse` takes); None: the training env
+            (label ``validation``, the training observation).
+
+    Raises:
+        ValueError: an unknown env or a bad option (naming it).
+    """
+    if target is None:
+        label, options = VALIDATION, config.env_options()
+    else:
+        parsed = EvalTarget.parse(target)
+        label, options = parsed.label, config.target_options(parsed)
+    core = GridCore(**options)
+    protocol = core.spec.protocol
+    det = config.eval_deterministic
+    return ResolvedTarget(
+        label=label,
+        options=options,
+        protocol=protocol,
+        episodes=config.eval_episodes or protocol.episodes,
+        deterministic=protocol.deterministic if det is None else det,
+        threshold=float(core.spec.threshold),
+        n_agents=core.n_agents,
+        max_steps=core.max_steps,
+        is_pool=core.spec.is_pool,
+        observation=core.observation,
+        observation_space=core.observation_space,
+    )
+
+
+def resolve_targets(config: RunConfig) -> list[ResolvedTarget]:
+    """The training env's target (``validation``), then each evaluating env's, in order."""
+    return [resolve_target(config), *(resolve_target(config, t) for t in config.targets())]
 
 
 class ProtocolEval(BaseCallback):
@@ -355,20 +438,28 @@ class ProtocolEval(BaseCallback):
     Stops training once the Validation Return reaches ``stop`` (when set).
     """
 
-    def __init__(self, config: RunConfig, run_dir: Path, model_space: Any, verbose: int = 0):
+    def __init__(
+        self,
+        config: RunConfig,
+        run_dir: Path,
+        model_space: Any,
+        verbose: int = 0,
+        targets: list[ResolvedTarget] | None = None,
+    ):
+        """``targets``: the training env's, then the evaluating envs' (resolved here if None)."""
         super().__init__(verbose)
         self.config, self.run_dir = config, run_dir
-        seed = EVAL_SEED * (config.seed + 1)
-        self.targets: list[_Target] = [self._target("validation", config.env_options(), seed)]
+        self.seed = EVAL_SEED * (config.seed + 1)
+        if targets is None:
+            targets = resolve_targets(config)
+        self.targets: list[ResolvedTarget] = targets[:1]
         self.skipped: dict[str, str] = {}
-        for target in config.targets():
-            options = config.target_options(target)
-            space = GridParallelEnv(**options).core.observation_space
-            reason = _check_space(model_space, space, target.label)
+        for target in targets[1:]:
+            reason = target.unfit(model_space)
             if reason:
                 self.skipped[target.label] = reason
             else:
-                self.targets.append(self._target(target.label, options, seed))
+                self.targets.append(target)
         self.next_eval = 0
         self._fresh = self._stop = False
         self.rows: list[dict[str, float]] = []
@@ -377,20 +468,13 @@ class ProtocolEval(BaseCallback):
         self.stopped_early = False
         self._csv: Any = None
 
-    def _target(self, label: str, options: dict[str, Any], seed: int) -> _Target:
-        protocol = get_spec(options["env"]).protocol
-        episodes = self.config.eval_episodes or protocol.episodes
-        det = self.config.eval_deterministic
-        deterministic = protocol.deterministic if det is None else det
-        return _Target(label, options, episodes, deterministic, seed)
-
     def evaluate_all(self) -> dict[str, float]:
         t0 = time.perf_counter()
         policy = sb3_policy(self.model)
         row: dict[str, float] = {"steps": float(self.num_timesteps)}
         for target in self.targets:
             result: EvalResult = run_episodes(
-                policy, target.options, target.episodes, target.deterministic, target.seed
+                policy, target.options, target.episodes, target.deterministic, self.seed
             )
             for key, value in result.summary().items():
                 row[f"{target.label}/{key}"] = value
@@ -472,7 +556,8 @@ def train(
     if run_dir.exists():
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True)
-    obs_type = GridParallelEnv(**config.env_options()).core.observation
+    targets = resolve_targets(config)
+    obs_type = targets[0].observation
     write_atomic(
         run_dir / "config.json",
         json.dumps(
@@ -481,6 +566,8 @@ def train(
                 "run_name": config.run_name,
                 "method": config.method,
                 "observation": obs_type.describe(),
+                "observation_params": observation_params(obs_type),
+                "targets": [t.to_json() for t in targets],
                 "versions": versions(),
             },
             indent=2,
@@ -493,7 +580,7 @@ def train(
         "MlpPolicy", venv, seed=config.seed, device="cpu", verbose=0, **config.hyperparams
     )
     model.set_logger(configure(str(run_dir / "tb"), ["tensorboard"]))
-    callback = ProtocolEval(config, run_dir, model.observation_space)
+    callback = ProtocolEval(config, run_dir, model.observation_space, targets=targets)
     with fast_torch_learning(model, config.fast_torch):
         t0 = time.perf_counter()
         model.learn(total_timesteps=config.steps, callback=callback, progress_bar=progress_bar)
@@ -502,7 +589,7 @@ def train(
     model.save(tmp_model)
     os.replace(tmp_model, run_dir / "model.zip")
     final = callback.rows[-1]
-    spec = get_spec(config.env)
+    threshold = targets[0].threshold
     summary = {
         "run_name": config.run_name,
         "method": config.method,
@@ -514,10 +601,8 @@ def train(
         "eval_share": callback.eval_seconds / wall if wall > 0 else 0.0,
         "train_steps_per_second": model.num_timesteps / max(wall - callback.eval_seconds, 1e-9),
         "stopped_early": callback.stopped_early,
-        "threshold": spec.threshold,
-        "steps_to_threshold": steps_to_threshold(
-            callback.rows, "validation/return", spec.threshold
-        ),
+        "threshold": threshold,
+        "steps_to_threshold": steps_to_threshold(callback.rows, "validation/return", threshold),
         "final": {k: v for k, v in final.items() if "/" in k},
         "skipped_eval_envs": callback.skipped,
     }
@@ -556,20 +641,18 @@ def evaluate_run(
             Observation on another grid size), said in so many words.
     """
     config, model = load_run(run_dir)
-    target = EvalTarget.parse(target)
-    options = config.target_options(target)
-    space = GridParallelEnv(**options).core.observation_space
-    reason = _check_space(model.observation_space, space, target.label)
+    resolved = resolve_target(config, target)
+    reason = resolved.unfit(model.observation_space)
     if reason:
         raise ValueError(
-            f"cannot evaluate {Path(run_dir).name} on {target.label}: {reason} "
+            f"cannot evaluate {Path(run_dir).name} on {resolved.label}: {reason} "
             f"(the run observes {config.method}; only size-independent observations transfer "
             "across grid sizes)"
         )
-    protocol = get_spec(target.env).protocol
+    protocol = resolved.protocol  # the env's own, not the run's overrides
     return run_episodes(
         sb3_policy(model),
-        options,
+        resolved.options,
         episodes or protocol.episodes,
         protocol.deterministic if deterministic is None else deterministic,
         seed,
