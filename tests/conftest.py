@@ -1,4 +1,4 @@
-"""Shared helpers for the environment-suite tests: the paper's layouts as drawn in DESIGN.md,
+"""Shared helpers for the environment-suite tests: the paper's layouts as docs/rules.md draws them,
 custom layouts as specs, and an independent shortest-path walker."""
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ def _one_torch_thread() -> Iterator[None]:
     torch.set_num_threads(threads)
 
 
-# The maps exactly as DESIGN.md draws them (rows top to bottom).
-DESIGN_LAYOUTS: dict[str, list[str]] = {
+# The maps exactly as docs/rules.md draws them (rows top to bottom).
+PAPER_LAYOUTS: dict[str, list[str]] = {
     "HoleyGrid": [
         "#########",
         "#A HHH G#",
@@ -120,7 +120,7 @@ DESIGN_LAYOUTS: dict[str, list[str]] = {
     ],
 }
 
-# DESIGN.md's optimal returns (50 - shortest path) of the named layouts.
+# docs/rules.md's optimal returns (50 - shortest path) of the named layouts.
 OPTIMAL_RETURNS: dict[str, int] = {
     "HoleyGrid": 42,
     "HoleyGridShift": 40,

@@ -1,4 +1,4 @@
-"""The PettingZoo and Gymnasium views: third-party API checkers, the rules of DESIGN.md seen through
+"""The PettingZoo and Gymnasium views: third-party API checkers, docs/rules.md seen through
 the envs, determinism, pickling, pools, the registry, bad input and rendering."""
 
 from __future__ import annotations

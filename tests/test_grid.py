@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import DESIGN_LAYOUTS, OPTIMAL_RETURNS
+from conftest import OPTIMAL_RETURNS, PAPER_LAYOUTS
 
 import crop_marl
 from crop_marl.env import grid
@@ -21,10 +22,11 @@ from crop_marl.env.grid import (
 )
 from crop_marl.env.registry import get_spec
 
-HOLEY = "\n".join(DESIGN_LAYOUTS["HoleyGrid"])
+HOLEY = "\n".join(PAPER_LAYOUTS["HoleyGrid"])
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_cell_codes_and_actions_match_the_design_table():
+def test_cell_codes_and_actions_match_the_rules_table():
     codes = (grid.WALL, grid.FIELD, grid.AGENT, grid.GOAL, grid.HOLE, grid.OTHER)
     assert codes == (0, 1, 2, 3, 4, 5)
     np.testing.assert_array_equal(grid.ACTIONS, [(-1, 0), (0, 1), (1, 0), (0, -1)])
@@ -83,7 +85,7 @@ def test_layout_equality_ignores_starts_and_hashes_by_grid():
 
 @pytest.mark.parametrize("name", list(OPTIMAL_RETURNS))
 def test_optimal_return_of_every_named_layout(name):
-    layout = parse_layout("\n".join(DESIGN_LAYOUTS[name]), name)
+    layout = parse_layout("\n".join(PAPER_LAYOUTS[name]), name)
     assert optimal_return(layout) == OPTIMAL_RETURNS[name]
     assert optimal_return(get_spec(name).layouts[0]) == OPTIMAL_RETURNS[name]
     # paper's alias names of the holey layouts share the same numbers
@@ -131,10 +133,34 @@ def test_multi_agent_layout_files_add_starts_on_column_one(base, n):
     assert (multi.starts[:, 1] == 1).all()
 
 
-@pytest.mark.parametrize("name", list(DESIGN_LAYOUTS))
-def test_layout_files_match_the_design(name):
+@pytest.mark.parametrize("name", list(PAPER_LAYOUTS))
+def test_layout_files_match_the_rules(name):
     layout = get_spec(name).layouts[0]
-    assert layout.to_text() == "\n".join(DESIGN_LAYOUTS[name])
+    assert layout.to_text() == "\n".join(PAPER_LAYOUTS[name])
+
+
+def _maps_drawn_in(markdown: str) -> dict[str, list[str]]:
+    """The maps of the page's code blocks, drawn side by side under a line of their names."""
+    maps: dict[str, list[str]] = {}
+    for block in re.findall(r"```\n(.*?)```", markdown, flags=re.DOTALL):
+        header, *rows = block.splitlines()
+        for name in re.finditer(r"\S+", header):
+            col = name.start()
+            width = len(rows[0][col:].split(" ")[0])  # a map's first row is all wall
+            body = []
+            for row in rows:
+                if not row[col : col + width].strip():
+                    break
+                body.append(row[col : col + width])
+            maps[name.group()] = body
+    return maps
+
+
+def test_the_rules_page_draws_the_maps_the_tests_hold():
+    page = ROOT / "docs" / "rules.md"
+    if not page.is_file():
+        pytest.skip("docs/ is not in this copy (an sdist)")
+    assert _maps_drawn_in(page.read_text(encoding="utf-8")) == PAPER_LAYOUTS
 
 
 # ---------------------------------------------------------------- bad layout files, one per class

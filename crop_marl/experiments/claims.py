@@ -1,4 +1,4 @@
-"""The paper's claims C1-C8 (DESIGN.md) as checks over measured runs.
+"""The paper's claims C1-C8 (docs/rules.md) as checks over measured runs.
 
 Each claim is a pure function of :class:`crop_marl.experiments.results.RunData` tables — what a
 sweep's run directories hold, or synthetic tables in tests — and gives a :class:`ClaimResult`:
@@ -78,7 +78,7 @@ class ClaimResult:
     """A claim's verdict.
 
     Attributes:
-        id, setting, paper: the claim as DESIGN.md states it.
+        id, setting, paper: the claim as docs/rules.md states it.
         rule: how it is checked here (the operationalisation, with its thresholds).
         status: "held", "not held" or "not run".
         measured: the measured numbers, in words.
