@@ -288,7 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
         dest="fast_torch",
         action="store_false",
         help="train with torch's default Adam loop and distribution argument checks (the same "
-        "algorithm, ~25%% slower)",
+        "algorithm, slower: crop-marl bench compares train.native_fast_torch.* and train.native.*)",
     )
     p.add_argument("--force", action="store_true", help="redo a finished run")
     p.add_argument("--no-progress", action="store_true")

@@ -67,7 +67,8 @@ def _augment(full_obs: NDArray[Any], rng: np.random.Generator, plan: tuple) -> N
     rows, cols = full_obs.shape
     ch, cw, h0, hn, w0, wn, blank = plan
     # All eight uniform draws in one call (the same numbers as separate calls, in order): the
-    # call, not the numbers, is what costs here; rng.integers with array bounds costs ~10x more.
+    # call, not the numbers, is what costs here (bench key obs_us.rad); rng.integers with array
+    # bounds costs several times more.
     u0, u1, u2, u3, u4, u5, v0, v1 = rng.random(8).tolist()
     i, j = int(u0 * (rows - ch + 1)), int(u1 * (cols - cw + 1))
     y0, x0 = int(u2 * (rows - ch + 1)), int(u3 * (cols - cw + 1))
@@ -121,8 +122,8 @@ class Rad(ObservationType):
         if not isinstance(self.augment, (bool, np.bool_)):
             raise ValueError(f"RAD augment must be True or False, got {self.augment!r}")
         object.__setattr__(self, "_rng", np.random.default_rng(self.seed))
-        # shape -> _plan(...): this dict lookup instead of the lru_cache call saves ~0.25 µs of
-        # RAD's ~2.6 µs, which runs once per agent and step
+        # shape -> _plan(...): a dict lookup costs less than the lru_cache call, and RAD runs once
+        # per agent and step (bench key obs_us.rad)
         object.__setattr__(self, "_plans", {})
 
     def space(self, full: Box, agent: Any = None) -> Box:

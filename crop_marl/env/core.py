@@ -198,9 +198,10 @@ class GridCore:
         if world.single:  # the canvas already shows the agent as itself
             return self.observation.observe(world.canvas, world.positions[0], rng)
         view = world.view(i)
-        obs = self.observation.observe(view, world.positions[i], rng)
-        world.unview(i)
-        return obs
+        try:
+            return self.observation.observe(view, world.positions[i], rng)
+        finally:
+            world.unview(i)  # the canvas is shared by every agent's view
 
     def _switch_memo(self, base: NDArray[np.int8]) -> None:
         # keyed by id, holding the grid so its id stays taken; bounded by the pool's size

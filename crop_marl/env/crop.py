@@ -147,7 +147,8 @@ def object_offsets(
     codes = full_obs.ravel()[order]
     needles = _needles(tuple(objects)) if eta == 1 and codes.dtype.itemsize == 1 else None
     if needles is not None:
-        # bytes.find over the codes in nearest-first order: ~3x faster than a (types, cells) mask
+        # bytes.find over the codes in nearest-first order: faster than a (types, cells) mask
+        # (bench key obs_us.object)
         text = codes.tobytes()
         first = [text.find(needle) for needle in needles]
         out = offsets[first]  # a -1 (type absent) picks the last row: zeroed below

@@ -4,7 +4,7 @@ State is a handful of arrays and small Python lists: the static grid of one layo
 (the grid with the living agents drawn in), each agent's cell and whether it is still on the grid.
 Agents are indexed 0 … n−1; views map those to names.
 
-Rules (DESIGN.md): every acting agent gets −1 a step; entering a goal adds +50, a hole −50, and
+Rules (docs/rules.md): every acting agent gets −1 a step; entering a goal adds +50, a hole −50, and
 either ends that agent, which leaves the grid at once. Moves are simultaneous and no agent has
 priority: two agents moving into one cell both stay; a move into a cell whose agent stays is
 cancelled, and so is a swap; a move into a cell that its agent is leaving goes ahead.
@@ -178,6 +178,7 @@ class GridWorld:
 
     def full_observation(self, i: int) -> NDArray[np.int8]:
         """A copy of agent ``i``'s full observation ((rows, cols) int8 codes)."""
-        obs = self.view(i).copy()
-        self.unview(i)
-        return obs
+        try:
+            return self.view(i).copy()
+        finally:
+            self.unview(i)

@@ -14,7 +14,7 @@ itself holds only the static features Wall, Field, Goal and Hole.
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -230,7 +230,3 @@ def extra_starts(layout: Layout, n_agents: int) -> NDArray[np.int64]:
             f"n_agents={n_agents}: layout {layout.name!r} has room for at most {len(starts)} agents"
         )
     return np.array(sorted(starts), dtype=np.int64)
-
-
-def describe(codes: Iterable[int]) -> str:
-    return ", ".join(CODE_NAMES[c] for c in sorted(codes))

@@ -136,7 +136,7 @@ QUICK = Budget(
     vec_seconds=0.08,
     train_reps=2,
     train_steps=1024,
-    # a shortened PPO iteration: rollouts weigh ~3x more than with the defaults, so the quick
+    # a shortened PPO iteration: rollouts weigh more than with the defaults, so the quick
     # ratios to the ceiling are lower bounds of the full mode's
     train_hyper={"n_steps": 256, "batch_size": 64, "n_epochs": 4},
     eval_steps=8192,
@@ -556,7 +556,7 @@ def bench_sweep(budget: Budget) -> dict[str, float]:
         warm.start()
         warm.join()
     # Rounds alternate the order (1 then 2 workers, then 2 then 1), so a drift in the machine's
-    # speed cancels; single pairs measured 1.75x to 2.06x here.
+    # speed cancels; single pairs vary by more than the sweep_scaling target's margin.
     seconds: dict[int, list[float]] = {1: [], 2: []}
     with tempfile.TemporaryDirectory(prefix="crop-marl-bench-") as tmp:
         for rnd in range(budget.sweep_rounds):

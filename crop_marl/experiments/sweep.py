@@ -207,8 +207,9 @@ def _context(start: bool = False) -> Any:
     """The worker context; ``start`` launches the forkserver now (its imports overlap ours)."""
     if "forkserver" in multiprocessing.get_all_start_methods():
         ctx = multiprocessing.get_context("forkserver")
-        # imported once in the server; every worker forked from it starts without the ~4 s import
-        # torch._dynamo is imported by the first Adam step (~1.3 s a run) unless preloaded here
+        # imported once in the server; every worker forked from it starts without the seconds-long
+        # import; torch._dynamo is imported by every run's first Adam step unless preloaded here
+        # (bench keys sweep_seconds.1 and .2)
         ctx.set_forkserver_preload(
             ["crop_marl.experiments.sweep", "crop_marl.rl.train", "torch._dynamo"]
         )

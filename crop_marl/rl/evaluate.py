@@ -19,7 +19,7 @@ tests/test_evaluate.py checks them against a plain loop over that API), about tw
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -40,8 +40,9 @@ def sb3_policy(model: Any) -> Policy:
     """The greedy/sampled action function of an SB3 actor-critic model.
 
     The same actions, from the same torch draws, as ``model.predict`` on a batch, through the
-    policy's public ``get_distribution``: ``predict``'s per-call space checks and reshapes cost
-    ~35% of a 100-episode batch here. Making it puts the policy in evaluation mode.
+    policy's public ``get_distribution``: ``predict``'s per-call space checks and reshapes were a
+    large share of a 100-episode batch (bench key ``eval_seconds_per_evaluation.Mazes7``). Making
+    it puts the policy in evaluation mode.
     """
     policy = model.policy
     policy.set_training_mode(False)  # as predict() does; nothing trains while this is in use
@@ -73,7 +74,6 @@ class EvalResult:
     holes: NDArray[np.bool_]
     collisions: NDArray[np.int64]
     lengths: NDArray[np.int64]
-    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def mean_return(self) -> float:
@@ -165,7 +165,8 @@ def _start(core: GridCore, e: int, seed: int, options: list[dict[str, Any]] | No
 
 def _cores(env_options: dict[str, Any], count: int) -> list[GridCore]:
     """``count`` cores of the env, kept between evaluations: a reset rebuilds all of a core's
-    episode state, and building 100 of them cost ~7% of an evaluation."""
+    episode state, and building 100 of them is a cost every evaluation would pay again (bench key
+    ``eval_seconds_per_evaluation.Mazes7``)."""
     key = tuple((k, v if _hashable(v) else repr(v)) for k, v in sorted(env_options.items()))
     cores = _CORES.pop(key, [])
     core_options = {k: v for k, v in env_options.items() if k != "render_mode"}

@@ -119,9 +119,9 @@ class RunConfig:
         threads: torch threads (1 is fastest for these small networks).
         vec: vector-env backend, ``"supersuit"`` (the reference stack) or ``"native"`` (same
             results, faster); see :func:`crop_marl.rl.vec.make_vec_env`.
-        fast_torch: the same algorithm, about 25% faster (PPO): torch's fused Adam kernel and no
-            argument checks in ``torch.distributions``; see :func:`use_fused_adam` and
-            :func:`distribution_checks`.
+        fast_torch: the same algorithm, faster (PPO; bench keys ``train.native_fast_torch.*``
+            against ``train.native.*``): torch's fused Adam kernel and no argument checks in
+            ``torch.distributions``; see :func:`use_fused_adam` and :func:`distribution_checks`.
     """
 
     env: str = "HoleyGrid"
@@ -262,8 +262,9 @@ def use_fused_adam(policy: Any) -> bool:
 def distribution_checks(enabled: bool) -> Iterator[None]:
     """Turn ``torch.distributions`` argument checks on or off for the block, then restore them.
 
-    The checks validate every action distribution's logits on each forward pass (~10% of PPO's
-    time here). Without them a diverging run still fails loudly: sampling from NaN logits raises
+    The checks validate every action distribution's logits on each forward pass, a share of PPO's
+    time that the bench shows (``train.native_fast_torch.*`` against ``train.native.*``). Without
+    them a diverging run still fails loudly: sampling from NaN logits raises
     in ``torch.multinomial`` during the next rollout (tested).
     """
     previous = Distribution._validate_args

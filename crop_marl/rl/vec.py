@@ -19,7 +19,8 @@ PettingZoo 1.27) gets something wrong; each has a test that fails without it (te
 
 ``make_vec_env(..., backend="native")`` gives the same vector env without supersuit
 (:class:`crop_marl.rl.fastvec.NativeVecEnv` under the same TeamMonitor): same slots, seeding,
-observations, rewards, dones and infos, at ~6x the step rate. supersuit stays the default and the
+observations, rewards, dones and infos, several times faster (bench keys ``vec.native`` and
+``vec.supersuit_path``). supersuit stays the default and the
 reference that the native backend is tested against (tests/test_fastvec.py).
 """
 
