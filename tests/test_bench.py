@@ -88,6 +88,39 @@ def test_every_key_with_a_tiny_budget(monkeypatch: pytest.MonkeyPatch, capsys) -
     assert "crop-marl bench" in out and "targets" in out
 
 
+def test_tables_are_built_from_the_figures_alone(capsys) -> None:
+    """Every figure set to a distinct value: each table cell shows the one figure its row and
+    column name, with no measuring."""
+    keys = sorted(expected_keys())
+    result: dict = {k: float(i + 1) for i, k in enumerate(keys)}
+    budget = {"eval_steps": 8192, "sweep_runs": 2, "sweep_rounds": 1}
+    result["meta"] = {
+        "mode": "synthetic",
+        "statistic": "none",
+        "cpu_count": 1,
+        "load_average_start": [0.0],
+        "budget": budget,
+    }
+    items = bench.report_items(result)
+    tables = {item.title: item for item in items if isinstance(item, bench.TableData)}
+    envs = tables["one env, random actions (steps/s)"]
+    assert envs.columns == ["view / env", *OBS]
+    gym = next(row for row in envs.rows if row[0] == "gym Maze11")
+    value = result[bench.env_key("gym", "Maze11", "object")]
+    assert gym[1 + OBS.index("object")] == f"{value:,.0f}"
+    training = next(t for title, t in tables.items() if title.startswith("PPO on HoleyGrid"))
+    assert [row[0] for row in training.rows] == list(OBS)
+    rad = training.rows[OBS.index("rad")]
+    assert rad[training.columns.index("ss ratio")] == (
+        f"{result['train_ratio_to_ceiling_supersuit.rad']:.3f}"
+    )
+    assert rad[-1] == f"{result['train_ratio_to_ceiling_native_fast_torch.rad']:.3f}"
+    lines = [item for item in items if isinstance(item, str)]
+    assert any(line.startswith("evaluation share of a 8,192-step Mazes7 run") for line in lines)
+    bench.print_tables(result)
+    assert "crop-marl bench" in capsys.readouterr().out
+
+
 def test_sections_can_be_chosen_and_unknown_ones_are_refused() -> None:
     result = bench.run_bench(quick=True, sections=["obs"])
     assert {k for k in result if k.startswith("obs_us.")} == {f"obs_us.{o}" for o in OBS}

@@ -80,21 +80,67 @@ EVAL_BUDGET = 200_000
 FAST = "native_fast_torch"  # the native vec env with RunConfig.fast_torch
 VEC_KEYS = {"supersuit": "supersuit_path", "native": "native"}
 
+# -- each figure's key, spelled once for the measurements, the targets and the tables
+
+
+def env_key(view: str, env: str, obs: str) -> str:
+    """Steps/s of one env view (``parallel``, ``aec``, ``gym``) with one observation."""
+    return f"env.{view}.{env}.{obs}"
+
+
+def obs_key(obs: str) -> str:
+    """µs per call of an observation function."""
+    return f"obs_us.{obs}"
+
+
+def vec_key(path: str) -> str:
+    """Slot-steps/s of a vector env: a backend of ``BACKENDS`` or ``dummy_gym``."""
+    return f"vec.{VEC_KEYS.get(path, path)}"
+
+
+def train_key(name: str, obs: str) -> str:
+    """PPO timesteps/s on ``name``: ``ceiling``, a backend, or ``FAST``."""
+    return f"train.{name}.{obs}"
+
+
+def ratio_key(name: str, obs: str) -> str:
+    """``name``'s PPO rate over the ceiling's (the native backend's key has no suffix)."""
+    return f"train_ratio_to_ceiling{'' if name == 'native' else '_' + name}.{obs}"
+
+
+def rollout_ratio_key(backend: str, obs: str) -> str:
+    """The same ratio with only the rollouts' difference charged to the env."""
+    return f"train_rollout_ratio.{backend}.{obs}"
+
+
+def step_us_key(name: str) -> str:
+    """µs of one vector-env step per slot in a PPO rollout (``ceiling`` or a backend)."""
+    return f"train_profile.env_step_us.{name}"
+
+
+MULTI_KEY = env_key("parallel", MULTI_ENV, "radius")
+AGENT_STEPS_KEY = f"agent_steps.parallel.{MULTI_ENV}.radius"
+OBS_TO_FLOAT_KEY = "train_profile.obs_to_float_us"
+FORWARD_KEY = "train_profile.policy_forward_us"
+EVAL_SHARE_KEY = f"eval_share.{EVAL_ENV}"
+EVAL_PROJECTED_KEY = f"eval_share.{EVAL_ENV}_projected_200k"
+EVAL_SECONDS_KEY = f"eval_seconds_per_evaluation.{EVAL_ENV}"
+
 TARGETS: dict[str, tuple[str, str, float]] = {  # key: (what, ">=" or "<=", bound)
     **{
-        f"env.parallel.HoleyGrid.{o}": (
+        env_key("parallel", "HoleyGrid", o): (
             f"parallel HoleyGrid {o}",
             ">=",
             150e3 if o == "full" else 100e3,
         )
         for o in OBS
     },
-    **{f"env.gym.HoleyGrid.{o}": (f"gym HoleyGrid {o}", ">=", 200e3) for o in OBS},
-    **{f"env.aec.HoleyGrid.{o}": (f"AEC HoleyGrid {o}", ">=", 50e3) for o in OBS},
-    f"env.parallel.{MULTI_ENV}.radius": ("4-agent HoleyGrid radius (env steps)", ">=", 50e3),
-    **{f"train_ratio_to_ceiling.{o}": (f"PPO {o}, native vec / ceiling", ">=", 0.95) for o in OBS},
+    **{env_key("gym", "HoleyGrid", o): (f"gym HoleyGrid {o}", ">=", 200e3) for o in OBS},
+    **{env_key("aec", "HoleyGrid", o): (f"AEC HoleyGrid {o}", ">=", 50e3) for o in OBS},
+    MULTI_KEY: ("4-agent HoleyGrid radius (env steps)", ">=", 50e3),
+    **{ratio_key("native", o): (f"PPO {o}, native vec / ceiling", ">=", 0.95) for o in OBS},
     "sweep_scaling": ("sweep, 2 workers / 1 worker", ">=", 1.8),
-    f"eval_share.{EVAL_ENV}_projected_200k": (f"evaluation share, {EVAL_ENV} 200k run", "<=", 0.10),
+    EVAL_PROJECTED_KEY: (f"evaluation share, {EVAL_ENV} 200k run", "<=", 0.10),
 }
 
 
@@ -258,11 +304,11 @@ def bench_envs(budget: Budget) -> dict[str, float]:
             for obs in OBS:
                 run = makers[view](env_name, obs)
                 run(200)  # warm caches
-                samplers[f"env.{view}.{env_name}.{obs}"] = _sampler(run, budget.env_seconds)
-    for count, key in ((False, "env"), (True, "agent_steps")):
+                samplers[env_key(view, env_name, obs)] = _sampler(run, budget.env_seconds)
+    for count, key in ((False, MULTI_KEY), (True, AGENT_STEPS_KEY)):
         run = _parallel_runner(MULTI_ENV, "radius", count_agents=count)
         run(200)
-        samplers[f"{key}.parallel.{MULTI_ENV}.radius"] = _sampler(run, budget.env_seconds)
+        samplers[key] = _sampler(run, budget.env_seconds)
     return _median_rates(samplers, budget.reps)
 
 
@@ -291,7 +337,7 @@ def bench_obs(budget: Budget) -> dict[str, float]:
             return len(pairs) * (n // len(pairs))
 
         run(len(pairs))
-        samplers[f"obs_us.{obs}"] = _sampler(run, budget.env_seconds, chunk=10 * len(pairs))
+        samplers[obs_key(obs)] = _sampler(run, budget.env_seconds, chunk=10 * len(pairs))
     rates = _median_rates(samplers, budget.reps)
     return {k: 1e6 / v for k, v in rates.items()}
 
@@ -328,8 +374,8 @@ def _vec_runner(venv: Any) -> Callable[[int], int]:
 
 def bench_vec(budget: Budget) -> dict[str, float]:
     options = {"env": "HoleyGrid", "observation": "full"}
-    venvs = {f"vec.{VEC_KEYS[b]}": _make_project_vec(options, b) for b in BACKENDS}
-    venvs["vec.dummy_gym"] = _dummy_gym("full")
+    venvs = {vec_key(b): _make_project_vec(options, b) for b in BACKENDS}
+    venvs[vec_key("dummy_gym")] = _dummy_gym("full")
     samplers = {}
     for key, venv in venvs.items():
         run = _vec_runner(venv)
@@ -399,21 +445,16 @@ def bench_train(budget: Budget) -> dict[str, float]:
                 runs = {name: _train_sample(*makers[name], budget) for name in order}
                 ceiling = runs["ceiling"]
                 for name, run in runs.items():
-                    samples.setdefault(f"train.{name}.{obs}", []).append(run.rate)
-                samples.setdefault(f"train_ratio_to_ceiling_{FAST}.{obs}", []).append(
-                    runs[FAST].rate / ceiling.rate
-                )
+                    samples.setdefault(train_key(name, obs), []).append(run.rate)
+                    if name != "ceiling":
+                        ratio = run.rate / ceiling.rate
+                        samples.setdefault(ratio_key(name, obs), []).append(ratio)
                 for backend in BACKENDS:
-                    suffix = "" if backend == "native" else "_supersuit"
-                    ratio = runs[backend].rate / ceiling.rate
-                    samples.setdefault(f"train_ratio_to_ceiling{suffix}.{obs}", []).append(ratio)
                     # the update phase is the same work in both runs, so its difference is noise:
                     # this ratio charges only the rollouts' difference to the env
                     extra = runs[backend].rollout_seconds - ceiling.rollout_seconds
                     rollout_ratio = ceiling.seconds / (ceiling.seconds + extra)
-                    samples.setdefault(f"train_rollout_ratio.{backend}.{obs}", []).append(
-                        rollout_ratio
-                    )
+                    samples.setdefault(rollout_ratio_key(backend, obs), []).append(rollout_ratio)
         result = {k: statistics.median(v) for k, v in samples.items()}
         result.update(_train_profile(budget))
     finally:
@@ -435,24 +476,33 @@ def _train_sample(make_venv: Callable[[], Any], fast_torch: bool, budget: Budget
 
     venv = make_venv()
     model = PPO("MlpPolicy", venv, seed=0, device="cpu", verbose=0, **budget.train_hyper)
-    collect = model.collect_rollouts
-    rollout = 0.0
-
-    def timed_collect(*args: Any, **kwargs: Any) -> Any:
-        nonlocal rollout
-        t0 = _cpu()
-        try:
-            return collect(*args, **kwargs)
-        finally:
-            rollout += _cpu() - t0
-
-    model.collect_rollouts = timed_collect  # type: ignore[method-assign]
+    timer = _rollout_timer()
     with fast_torch_learning(model, fast_torch):
         t0 = _cpu()
-        model.learn(total_timesteps=budget.train_steps)
+        model.learn(total_timesteps=budget.train_steps, callback=timer)
         took = _cpu() - t0
     venv.close()
-    return _TrainRun(model.num_timesteps / took, took, rollout)
+    return _TrainRun(model.num_timesteps / took, took, timer.seconds)
+
+
+def _rollout_timer() -> Any:
+    """An SB3 callback summing the CPU seconds between each rollout's start and end."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class RolloutTimer(BaseCallback):
+        seconds = 0.0
+        _start = 0.0
+
+        def _on_rollout_start(self) -> None:
+            self._start = _cpu()
+
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_end(self) -> None:
+            self.seconds += _cpu() - self._start
+
+    return RolloutTimer()
 
 
 def _train_profile(budget: Budget) -> dict[str, float]:
@@ -483,13 +533,13 @@ def _train_profile(budget: Budget) -> dict[str, float]:
         return n
 
     samplers = {
-        "train_profile.obs_to_float_us": _sampler(to_float, budget.vec_seconds, 200),
-        "train_profile.policy_forward_us": _sampler(forward, budget.vec_seconds, 200),
+        OBS_TO_FLOAT_KEY: _sampler(to_float, budget.vec_seconds, 200),
+        FORWARD_KEY: _sampler(forward, budget.vec_seconds, 200),
     }
     for name, venv in venvs.items():
         run = _vec_runner(venv)
         per_slot = venv.num_envs
-        samplers[f"train_profile.env_step_us.{name}"] = lambda run=run, n=per_slot: (
+        samplers[step_us_key(name)] = lambda run=run, n=per_slot: (
             _timed(run, budget.vec_seconds, 200) / n
         )
     return {k: 1e6 / v for k, v in _median_rates(samplers, budget.reps).items()}
@@ -519,9 +569,9 @@ def bench_eval(budget: Budget) -> dict[str, float]:
     n_evals = total // config.eval_every + 1
     projected = n_evals * per_eval / (n_evals * per_eval + total * per_step)
     return {
-        f"eval_share.{EVAL_ENV}": summary["eval_share"],
-        f"eval_share.{EVAL_ENV}_projected_200k": projected,
-        f"eval_seconds_per_evaluation.{EVAL_ENV}": per_eval,
+        EVAL_SHARE_KEY: summary["eval_share"],
+        EVAL_PROJECTED_KEY: projected,
+        EVAL_SECONDS_KEY: per_eval,
     }
 
 
@@ -664,7 +714,102 @@ def _rate(value: float) -> str:
     return f"{value / 1e3:,.1f}k" if value >= 1e3 else f"{value:,.0f}"
 
 
+@dataclass(frozen=True)
+class TableData:
+    """One table of the bench's output: what :func:`print_tables` draws (columns after the first
+    right-aligned when ``numbers``)."""
+
+    title: str
+    columns: list[str]
+    rows: list[list[str]]
+    caption: str = ""
+    numbers: bool = True
+
+
+def report_items(result: dict[str, Any]) -> list[TableData | str]:
+    """The tables and one-line figures of a bench result, in print order, as plain data.
+
+    Only the sections present in ``result`` appear (``--only`` runs some).
+    """
+    items: list[TableData | str] = []
+    meta = result["meta"]
+    if any(k.startswith("env.") for k in result):
+        rows = [
+            [f"{view} {env}", *(_rate(result[env_key(view, env, o)]) for o in OBS)]
+            for view in VIEWS
+            for env in ENVS
+        ]
+        multi = f"{_rate(result[MULTI_KEY])} ({_rate(result[AGENT_STEPS_KEY])} agent-steps)"
+        rows.append([f"parallel {MULTI_ENV}", *(multi if o == "radius" else "" for o in OBS)])
+        if obs_key("full") in result:
+            rows.append(["obs function (µs/call)", *(f"{result[obs_key(o)]:.2f}" for o in OBS)])
+        items.append(TableData("one env, random actions (steps/s)", ["view / env", *OBS], rows))
+    elif obs_key("full") in result:
+        items.append("obs µs/call: " + ", ".join(f"{o} {result[obs_key(o)]:.2f}" for o in OBS))
+    dummy = vec_key("dummy_gym")
+    if dummy in result:
+        rows = [
+            [key[len("vec.") :], _rate(value), f"{value / result[dummy]:.2f}"]
+            for key, value in result.items()
+            if key.startswith("vec.")
+        ]
+        title = f"vector env, {VEC_COPIES} copies of HoleyGrid Full (slot-steps/s)"
+        items.append(TableData(title, ["path", "steps/s", "× dummy_gym"], rows))
+    if train_key("ceiling", "full") in result:
+        short = {"supersuit": "ss", "native": "native"}
+        columns = ["obs", "ceiling", *BACKENDS, *(f"{short[b]} ratio" for b in BACKENDS)]
+        columns += [*(f"{short[b]} rollout ratio" for b in BACKENDS), "native+fast_torch ratio"]
+        rows = [
+            [
+                obs,
+                *(f"{result[train_key(n, obs)]:,.0f}" for n in ("ceiling", *BACKENDS)),
+                *(f"{result[ratio_key(b, obs)]:.3f}" for b in BACKENDS),
+                *(f"{result[rollout_ratio_key(b, obs)]:.3f}" for b in BACKENDS),
+                f"{result[ratio_key(FAST, obs)]:.3f}",
+            ]
+            for obs in OBS
+        ]
+        caption = (
+            "ratio: whole learn(); rollout ratio: only the rollout phases' difference charged to "
+            "the env (ss = supersuit); native+fast_torch: crop-marl's training path (fused Adam, "
+            "no distribution checks) against the same SB3-default ceiling"
+        )
+        title = "PPO on HoleyGrid (timesteps/s) and ratios to the do-nothing ceiling"
+        items.append(TableData(title, columns, rows, caption))
+        steps = ", ".join(f"{n} {result[step_us_key(n)]:.1f}" for n in ("ceiling", *BACKENDS))
+        items.append(
+            "one PPO rollout step, in µs (HoleyGrid Full, 4 envs): "
+            f"obs→float {result[OBS_TO_FLOAT_KEY]:.1f}, "
+            f"policy forward {result[FORWARD_KEY]:.1f}, vec env step: {steps}"
+        )
+    if EVAL_SHARE_KEY in result:
+        items.append(
+            f"evaluation share of a {meta['budget']['eval_steps']:,}-step {EVAL_ENV} run: "
+            f"{result[EVAL_SHARE_KEY]:.1%} ({result[EVAL_SECONDS_KEY]:.2f} s an evaluation; "
+            f"projected to 200k steps: {result[EVAL_PROJECTED_KEY]:.1%})"
+        )
+    if "sweep_scaling" in result:
+        items.append(
+            f"sweep: {meta['budget']['sweep_runs']} runs, mean of "
+            f"{meta['budget']['sweep_rounds']} round(s): "
+            f"1 worker {result['sweep_seconds.1']:.1f} s, "
+            f"2 workers {result['sweep_seconds.2']:.1f} s → scaling {result['sweep_scaling']:.2f}×"
+        )
+    if result.get("targets"):
+        rows = []
+        for target in result["targets"].values():
+            fmt = (lambda v: f"{v:.3f}") if target["target"] < 10 else _rate
+            needed = {">=": "≥ ", "<=": "≤ "}[target["direction"]] + fmt(target["target"])
+            met = "[green]yes[/]" if target["met"] else "[red]no[/]"
+            rows.append([target["what"], fmt(target["value"]), needed, met])
+        items.append(
+            TableData("targets", ["target", "figure", "needed", "met"], rows, numbers=False)
+        )
+    return items
+
+
 def print_tables(result: dict[str, Any], console: Any = None) -> None:
+    """Draw :func:`report_items` of ``result`` with rich, under a line on how it was measured."""
     from rich.console import Console
     from rich.table import Table
 
@@ -675,98 +820,15 @@ def print_tables(result: dict[str, Any], console: Any = None) -> None:
         f"{meta['cpu_count']} CPUs, load {meta['load_average_start'][0]:.2f} → "
         f"{meta.get('load_average_end', [math.nan])[0]:.2f}, {meta.get('seconds', 0):.0f} s)"
     )
-    if any(k.startswith("env.") for k in result):
-        table = Table(title="one env, random actions (steps/s)")
-        table.add_column("view / env")
-        for obs in OBS:
-            table.add_column(obs, justify="right")
-        for view in VIEWS:
-            for env_name in ENVS:
-                table.add_row(
-                    f"{view} {env_name}",
-                    *(_rate(result[f"env.{view}.{env_name}.{o}"]) for o in OBS),
-                )
-        key = f"parallel.{MULTI_ENV}.radius"
-        table.add_row(
-            f"parallel {MULTI_ENV}",
-            "",
-            f"{_rate(result['env.' + key])} ({_rate(result['agent_steps.' + key])} agent-steps)",
-            "",
-            "",
-            "",
-        )
-        if "obs_us.full" in result:
-            table.add_row("obs function (µs/call)", *(f"{result[f'obs_us.{o}']:.2f}" for o in OBS))
-        console.print(table)
-    elif "obs_us.full" in result:
-        console.print("obs µs/call: " + ", ".join(f"{o} {result[f'obs_us.{o}']:.2f}" for o in OBS))
-    if "vec.dummy_gym" in result:
-        table = Table(title=f"vector env, {VEC_COPIES} copies of HoleyGrid Full (slot-steps/s)")
-        table.add_column("path")
-        table.add_column("steps/s", justify="right")
-        table.add_column("× dummy_gym", justify="right")
-        for key in [k for k in result if k.startswith("vec.")]:
-            table.add_row(
-                key[4:], _rate(result[key]), f"{result[key] / result['vec.dummy_gym']:.2f}"
-            )
-        console.print(table)
-    if "train.ceiling.full" in result:
-        table = Table(
-            title="PPO on HoleyGrid (timesteps/s) and ratios to the do-nothing ceiling",
-            caption="ratio: whole learn(); rollout ratio: only the rollout phases' difference "
-            "charged to the env (ss = supersuit); native+fast_torch: crop-marl's training path "
-            "(fused Adam, no distribution checks) against the same SB3-default ceiling",
-        )
-        columns = ["obs", "ceiling", "supersuit", "native", "ss ratio", "native ratio"]
-        columns += ["ss rollout ratio", "native rollout ratio", "native+fast_torch ratio"]
-        for col in columns:
-            table.add_column(col, justify="right" if col != "obs" else "left")
-        for obs in OBS:
-            suffix = {"native": "", "supersuit": "_supersuit"}
-            table.add_row(
-                obs,
-                f"{result[f'train.ceiling.{obs}']:,.0f}",
-                *(f"{result[f'train.{b}.{obs}']:,.0f}" for b in BACKENDS),
-                *(f"{result[f'train_ratio_to_ceiling{suffix[b]}.{obs}']:.3f}" for b in BACKENDS),
-                *(f"{result[f'train_rollout_ratio.{b}.{obs}']:.3f}" for b in BACKENDS),
-                f"{result[f'train_ratio_to_ceiling_{FAST}.{obs}']:.3f}",
-            )
-        console.print(table)
-        console.print(
-            "one PPO rollout step, in µs (HoleyGrid Full, 4 envs): "
-            f"obs→float {result['train_profile.obs_to_float_us']:.1f}, "
-            f"policy forward {result['train_profile.policy_forward_us']:.1f}, vec env step: "
-            + ", ".join(
-                f"{b} {result[f'train_profile.env_step_us.{b}']:.1f}"
-                for b in ("ceiling", *BACKENDS)
-            )
-        )
-    if f"eval_share.{EVAL_ENV}" in result:
-        console.print(
-            f"evaluation share of a {meta['budget']['eval_steps']:,}-step {EVAL_ENV} run: "
-            f"{result[f'eval_share.{EVAL_ENV}']:.1%} "
-            f"({result[f'eval_seconds_per_evaluation.{EVAL_ENV}']:.2f} s an evaluation; "
-            f"projected to 200k steps: {result[f'eval_share.{EVAL_ENV}_projected_200k']:.1%})"
-        )
-    if "sweep_scaling" in result:
-        console.print(
-            f"sweep: {meta['budget']['sweep_runs']} runs, mean of "
-            f"{meta['budget']['sweep_rounds']} round(s): "
-            f"1 worker {result['sweep_seconds.1']:.1f} s, "
-            f"2 workers {result['sweep_seconds.2']:.1f} s → scaling {result['sweep_scaling']:.2f}×"
-        )
-    if result.get("targets"):
-        table = Table(title="targets")
-        for col in ("target", "figure", "needed", "met"):
-            table.add_column(col)
-        for t in result["targets"].values():
-            fmt = (lambda v: f"{v:.3f}") if t["target"] < 10 else _rate
-            table.add_row(
-                t["what"],
-                fmt(t["value"]),
-                {">=": "≥ ", "<=": "≤ "}[t["direction"]] + fmt(t["target"]),
-                "[green]yes[/]" if t["met"] else "[red]no[/]",
-            )
+    for item in report_items(result):
+        if isinstance(item, str):
+            console.print(item)
+            continue
+        table = Table(title=item.title, caption=item.caption or None)
+        for k, column in enumerate(item.columns):
+            table.add_column(column, justify="right" if item.numbers and k else "left")
+        for row in item.rows:
+            table.add_row(*row)
         console.print(table)
 
 
@@ -798,4 +860,4 @@ def add_parser(subparsers: Any) -> None:
     p.set_defaults(func=cmd_bench)
 
 
-__all__ = ["add_parser", "run_bench", "print_tables", "SECTIONS", "QUICK", "FULL"]
+__all__ = ["add_parser", "run_bench", "report_items", "print_tables", "SECTIONS", "QUICK", "FULL"]
