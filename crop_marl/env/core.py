@@ -158,15 +158,20 @@ class GridCore:
             the episode ended and not ``observe_last``).
         """
         rewards, terminated, truncated = self.world.step(actions)
-        observe = self.observe
         if self.n_agents == 1:  # the common case, without comprehensions (a view's hot path)
             if terminated[0] or truncated:
-                seen = [observe(0, rng)] if observe_last else []
+                seen = [self.observe(0, rng)] if observe_last else []
                 return rewards, terminated, truncated, [], seen
-            return rewards, terminated, truncated, _FIRST, [observe(0, rng)]
+            return rewards, terminated, truncated, _FIRST, [self.observe(0, rng)]
         left = [i for i in acting if not (terminated[i] or truncated)]
-        seen = [observe(i, rng) for i in acting] if left or observe_last else []
+        seen = [self.observe(i, rng) for i in acting] if left or observe_last else []
         return rewards, terminated, truncated, left, seen
+
+    def step_one(self, action: int, rng: np.random.Generator) -> tuple[float, bool, bool, Any]:
+        """:meth:`step` of a one-agent env, its results unpacked: (reward, terminated, truncated,
+        observation). The Gymnasium view's hot path."""
+        rewards, terminated, truncated = self.world.step((action,))
+        return rewards[0], terminated[0], truncated, self.observe(0, rng)
 
     def _check_starts(self, layout: Layout, starts: Any) -> NDArray[np.int64]:
         arr = np.asarray(starts)

@@ -27,7 +27,6 @@ from .parallel_env import RENDER_MODES
 from .registry import EnvSpec
 
 NAMESPACE = "crop_marl"
-_ONE_AGENT = (0,)  # who acts in step()
 
 
 class GridEnv(gymnasium.Env):
@@ -70,10 +69,9 @@ class GridEnv(gymnasium.Env):
         if not (isinstance(a, (int, np.integer)) and 0 <= a < 4):
             raise ValueError(f"action must be an integer in 0..3, got {action!r}")
         core = self.core
-        rewards, terms, truncated, _, seen = core.step((int(a),), _ONE_AGENT, self._rng)
-        terminated = terms[0]
+        reward, terminated, truncated, obs = core.step_one(int(a), self._rng)
         self._finished = terminated or truncated
-        return seen[0], rewards[0], terminated, truncated, core.info(0, terminated, truncated)
+        return obs, reward, terminated, truncated, core.info(0, terminated, truncated)
 
     def render(self) -> str | np.ndarray | None:
         if self.render_mode == "ansi":
