@@ -33,7 +33,7 @@ type from a name, a dict of parameters or a list (a composition).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from functools import lru_cache
 from typing import Any, ClassVar
 
@@ -41,11 +41,21 @@ import numpy as np
 from gymnasium.spaces import Box
 from numpy.typing import NDArray
 
-from .grid import AGENT, CODE_NAMES, CODES_BY_NAME, FIELD, GOAL, HOLE, MAX_CODE, MAX_SIDE, WALL
+from .grid import (
+    AGENT,
+    CODE_NAMES,
+    CODES_BY_NAME,
+    FIELD,
+    GOAL,
+    HOLE,
+    MAX_CODE,
+    MAX_SIDE,
+    MOVES,
+    WALL,
+)
 
 OBS_DTYPE = np.int8
 Pos = tuple[int, int]
-DEFAULT_MOVES: tuple[Pos, ...] = ((-1, 0), (0, 1), (1, 0), (0, -1))
 HOLEY_OBJECTS: tuple[int, ...] = (WALL, FIELD, GOAL, HOLE)
 OFFSET_BOUND = MAX_SIDE - 1
 
@@ -83,7 +93,7 @@ def radius(full_obs: NDArray[Any], rho: Pos = (2, 2), pos: Pos | None = None) ->
 
 
 def action(
-    full_obs: NDArray[Any], moves: Sequence[Pos] = DEFAULT_MOVES, pos: Pos | None = None
+    full_obs: NDArray[Any], moves: Sequence[Pos] = MOVES, pos: Pos | None = None
 ) -> NDArray[np.int8]:
     """(len(moves),) the codes of the cells each move leads to; beyond the grid is Wall."""
     r, c = locate_agent(full_obs) if pos is None else pos
@@ -152,7 +162,8 @@ def object_offsets(
     codes = full_obs.ravel()[order]
     needles = _needles(tuple(objects)) if eta == 1 and codes.dtype.itemsize == 1 else None
     if needles is not None:
-        # bytes.find over the codes in nearest-first order: ~3x faster than a (types, cells) mask
+        # bytes.find over the codes in nearest-first order: faster than a (types, cells) mask
+        # (bench key obs_us.object)
         text = codes.tobytes()
         first = [text.find(needle) for needle in needles]
         out = offsets[first]  # a -1 (type absent) picks the last row: zeroed below
@@ -256,7 +267,7 @@ class Radius(ObservationType):
 class Action(ObservationType):
     """Action CROP: the codes of the cells the moves μ lead to (paper: the four moves)."""
 
-    moves: tuple[Pos, ...] = DEFAULT_MOVES
+    moves: tuple[Pos, ...] = MOVES
     name: ClassVar[str] = "action"
     params: ClassVar[dict[str, str]] = {"moves": "list of (drow, dcol) pairs, default the 4 moves"}
 
@@ -508,3 +519,34 @@ def _parse_scalar(text: str) -> Any:
         return float(text)
     except ValueError:
         return text
+
+
+def observation_params(obs: ObservationType) -> dict[str, Any] | list[Any]:
+    """An observation type as JSON-ready data that :func:`make_observation` turns back into it.
+
+    ``{"type": name, <parameter>: value, ...}`` with every parameter (defaults included, Object's
+    types by name); a composition is the list of its parts. Runs record it (config.json) so that
+    reports read the parameters instead of parsing :meth:`ObservationType.describe`.
+
+    Example:
+        >>> observation_params(make_observation("object:eta=2").for_env(frozenset({0, 1, 3})))
+        {'type': 'object', 'eta': 2, 'objects': ['wall', 'field', 'goal']}
+    """
+    if isinstance(obs, Composed):
+        return [observation_params(p) for p in obs.parts]
+    params: dict[str, Any] = {"type": obs.name}
+    for f in fields(obs):  # type: ignore[arg-type]
+        value = getattr(obs, f.name)
+        if isinstance(obs, Object) and f.name == "objects" and value is not None:
+            value = [CODE_NAMES[c] for c in value]
+        params[f.name] = _plain(value)
+    return params
+
+
+def _plain(value: Any) -> Any:
+    """Tuples (and numpy scalars) as JSON holds them: lists and Python numbers."""
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value

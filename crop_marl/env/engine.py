@@ -4,7 +4,7 @@ State is a handful of arrays and small Python lists: the static grid of one layo
 (the grid with the living agents drawn in), each agent's cell and whether it is still on the grid.
 Agents are indexed 0 … n−1; views map those to names.
 
-Rules (DESIGN.md): every acting agent gets −1 a step; entering a goal adds +50, a hole −50, and
+Rules (docs/rules.md): every acting agent gets −1 a step; entering a goal adds +50, a hole −50, and
 either ends that agent, which leaves the grid at once. The step limit ends the episode of everyone
 still on the grid: a truncation by default (Gymnasium's meaning: the value is bootstrapped), or a
 termination with ``step_limit="terminate"`` (the paper's code: no bootstrap). Moves are
@@ -26,16 +26,12 @@ from .grid import (
     GOAL_REWARD,
     HOLE,
     HOLE_REWARD,
+    MOVES,
     OTHER,
     STEP_REWARD,
     WALL,
     Layout,
 )
-
-DELTAS = ((-1, 0), (0, 1), (1, 0), (0, -1))
-
-STEP_LIMITS = ("truncate", "terminate")
-"""What reaching ``max_steps`` is: a truncation (the default) or a termination (the paper's)."""
 
 STEP_LIMITS = ("truncate", "terminate")
 """What reaching ``max_steps`` is: a truncation (the default) or a termination (the paper's)."""
@@ -113,7 +109,7 @@ class GridWorld:
         events = self.events
         target: dict[int, tuple[int, int]] = {}
         for i in alive:
-            dr, dc = DELTAS[actions[i]]
+            dr, dc = MOVES[actions[i]]
             r, c = pos[i][0] + dr, pos[i][1] + dc
             if cells[r * cols + c] == WALL:
                 target[i], events[i] = pos[i], BUMPED_WALL
@@ -166,7 +162,7 @@ class GridWorld:
         if not self.alive[0]:
             return [0.0], [False], False
         (r, c) = self.positions[0]
-        dr, dc = DELTAS[action]
+        dr, dc = MOVES[action]
         nr, nc = r + dr, c + dc
         cell = self._cells[nr * self._cols + nc]
         self.t += 1
@@ -202,6 +198,7 @@ class GridWorld:
 
     def full_observation(self, i: int) -> NDArray[np.int8]:
         """A copy of agent ``i``'s full observation ((rows, cols) int8 codes)."""
-        obs = self.view(i).copy()
-        self.unview(i)
-        return obs
+        try:
+            return self.view(i).copy()
+        finally:
+            self.unview(i)
