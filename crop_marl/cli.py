@@ -13,9 +13,19 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+from numpy.typing import NDArray
+
 from . import __version__
 from .argtypes import positive_int
 from .env.crop import make_observation, parse_observation_arg
+from .env.parallel_env import GridParallelEnv
+from .env.play import play
+from .env.registry import get_spec, names
+from .env.render import ansi, coverage_rgb, layout_rgb, mosaic, rgb_array
+from .experiments import bench, report, sweep
+from .rl.choices import ALGOS, VEC_BACKENDS
+from .rl.video import EpisodeRecorder, check_video_path, write_video
 from .tables import format_table
 
 EXTRAS = {
@@ -62,8 +72,6 @@ OBS_HELP = (
 
 
 def cmd_envs(args: argparse.Namespace) -> int:
-    from .env.registry import get_spec, names
-
     rows = []
     for name in names():
         spec = get_spec(name)
@@ -87,12 +95,17 @@ def cmd_envs(args: argparse.Namespace) -> int:
     return 0
 
 
+def save_png(image: NDArray[np.uint8], path: str | Path) -> Path:
+    """Write an RGB array ((rows, cols, 3) uint8) as PNG, creating the folder."""
+    import matplotlib.image  # only this command writes PNGs: keep matplotlib out of the others
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    matplotlib.image.imsave(path, image)
+    return path
+
+
 def cmd_render(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from .env.parallel_env import GridParallelEnv
-    from .env.render import coverage_rgb, layout_rgb, mosaic, rgb_array, save_png
-
     env = GridParallelEnv(
         args.env,
         observation=args.observation,
@@ -116,15 +129,12 @@ def cmd_render(args: argparse.Namespace) -> int:
         + (f", {core.observation.describe()})" if args.observation else ")")
     )
     if args.ansi:
-        from .env.render import ansi
-
         print(ansi(core.world))
     return 0
 
 
 def _config_from_args(args: argparse.Namespace):
-    from .env.registry import get_spec
-    from .rl.train import RunConfig
+    from .rl.train import RunConfig  # torch: imported by the commands that train or evaluate
 
     stop = None
     if args.stop is not None:
@@ -208,8 +218,7 @@ def video_path(video: Path, label: str, several: bool) -> Path:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from .rl.train import evaluate_run
-    from .rl.video import EpisodeRecorder, check_video_path, write_video
+    from .rl.train import evaluate_run  # torch: imported by the commands that evaluate
 
     video = check_video_path(args.video) if args.video else None
     rows = []
@@ -240,9 +249,6 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_play(args: argparse.Namespace) -> int:
-    from .env.parallel_env import GridParallelEnv
-    from .env.play import play
-
     env = GridParallelEnv(args.env, n_agents=args.n_agents, random_start=args.random_start)
     episodes = play(env, seed=args.seed)
     print(f"played {len(episodes)} episode{'s' * (len(episodes) != 1)}")
@@ -299,7 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train one run with the paper's protocol")
     p.add_argument("--env", default="HoleyGrid", help="training env (name or layout file)")
     p.add_argument("--observation", type=_observation, default=None, help=OBS_HELP)
-    p.add_argument("--algo", choices=["ppo", "a2c"], default="ppo")
+    p.add_argument("--algo", choices=ALGOS, default="ppo")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=positive_int, default=1_000_000, help="step budget (default 1M)")
     p.add_argument(
@@ -349,7 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--vec",
-        choices=["supersuit", "native"],
+        choices=VEC_BACKENDS,
         default="supersuit",
         help="vector env: supersuit's stack (reference) or the native one (same results, faster)",
     )
@@ -358,7 +364,7 @@ def build_parser() -> argparse.ArgumentParser:
         dest="fast_torch",
         action="store_false",
         help="train with torch's default Adam loop and distribution argument checks (the same "
-        "algorithm, ~25%% slower)",
+        "algorithm, slower: crop-marl bench compares train.native_fast_torch.* and train.native.*)",
     )
     p.add_argument("--force", action="store_true", help="redo a finished run")
     p.add_argument("--no-progress", action="store_true")
@@ -398,8 +404,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=positive_int, default=200_000, help="budget per run")
     p.set_defaults(func=cmd_demo)
-
-    from .experiments import bench, report, sweep
 
     for module in (sweep, report, bench):
         module.add_parser(sub)

@@ -75,15 +75,17 @@ class GridEnv(gymnasium.Env):
         self.observation_space = self.core.observation_space
         self.action_space = Discrete(4)
         self._finished = True
+        self._rng: np.random.Generator | None = None
         self._window: Any = None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        self.core.reset(self.np_random, options)
+        self._rng = self.np_random  # this episode's generator, read once (the property costs)
+        (first,) = self.core.reset(self._rng, options)
         self._finished = False
         if self.render_mode == "human":
             self.render()
-        return self.core.observe(0, self.np_random), {}
+        return first, {}
 
     def step(self, action: Any):
         if self._finished:
@@ -93,13 +95,11 @@ class GridEnv(gymnasium.Env):
         if not (isinstance(a, (int, np.integer)) and 0 <= a < 4):
             raise ValueError(f"action must be an integer in 0..3, got {action!r}")
         core = self.core
-        rewards, terms, truncated = core.world.step((int(a),))
-        terminated = terms[0]
+        reward, terminated, truncated, obs = core.step_one(int(a), self._rng)
         self._finished = terminated or truncated
-        obs = core.observe(0, self._np_random)  # set by reset(); the property costs ~4% here
         if self.render_mode == "human":
             self.render()
-        return obs, rewards[0], terminated, truncated, core.info(0, terminated, truncated)
+        return obs, reward, terminated, truncated, core.info(0, terminated, truncated)
 
     def render(self) -> str | np.ndarray | None:
         if self.render_mode == "ansi":

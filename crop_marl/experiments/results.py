@@ -30,6 +30,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ..env.registry import get_spec
+
 VALIDATION = "validation"
 
 # two-sided 95% Student-t critical values t_{0.975, df}, df = 1..30
@@ -120,6 +122,10 @@ class RunData:
         stop: its early-stop return (None: no early stop).
         eval_labels: the evaluating envs it was evaluated on, in order.
         observation: the observation's description (``object(eta=1,objects=...)``).
+        observation_params: the training observation as data (``crop.observation_params``);
+            None for runs written before config.json recorded it.
+        targets: label → what config.json recorded about each env the run is evaluated on
+            (``validation`` included: env, threshold, episodes, ...); empty for older runs.
         rad_eval_augment: whether RAD observations were augmented in evaluation.
         threshold: the training env's "solved" bar.
         finished: it has its ``done`` marker.
@@ -138,6 +144,8 @@ class RunData:
     stop: float | None = None
     eval_labels: tuple[str, ...] = ()
     observation: str = ""
+    observation_params: Any = None
+    targets: dict[str, dict[str, Any]] = field(default_factory=dict)
     rad_eval_augment: bool = True
     threshold: float = math.nan
     finished: bool = True
@@ -253,8 +261,6 @@ def load_run(run_dir: str | Path, experiment: str | None = None) -> RunData:
         FileNotFoundError: no config.json.
         ValueError: unreadable files of a finished run.
     """
-    from ..env.registry import get_spec
-
     run_dir = Path(run_dir)
     config_file = run_dir / "config.json"
     if not config_file.is_file():
@@ -273,8 +279,11 @@ def load_run(run_dir: str | Path, experiment: str | None = None) -> RunData:
     labels = tuple(
         k[: -len("/return")] for k in metrics if k.endswith("/return") and k != ret(VALIDATION)
     )
-    threshold = summary.get("threshold")
+    targets = {t["label"]: t for t in data.get("targets", [])}
+    threshold = summary.get("threshold", targets.get(VALIDATION, {}).get("threshold"))
     if threshold is None:
+        # Fallback for unfinished runs written before config.json recorded its targets (a sweep
+        # in that format may still be running): the registry's bar for the training env.
         try:
             threshold = get_spec(config["env"]).threshold
         except ValueError:
@@ -295,6 +304,8 @@ def load_run(run_dir: str | Path, experiment: str | None = None) -> RunData:
         stop=None if stop is None else float(stop),
         eval_labels=labels,
         observation=str(data.get("observation", "")),
+        observation_params=data.get("observation_params"),
+        targets=targets,
         rad_eval_augment=bool(config.get("rad_eval_augment", True)),
         threshold=float(threshold),
         finished=finished,

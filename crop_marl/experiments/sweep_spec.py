@@ -43,7 +43,9 @@ from pathlib import Path
 from typing import Any
 
 from ..env.engine import STEP_LIMITS
-from ..rl.train import ALGOS, EVAL_TIMINGS, RunConfig
+from ..env.registry import get_spec
+from ..rl.choices import ALGOS, EVAL_TIMINGS
+from ..rl.train import RunConfig
 
 TOP_KEYS = frozenset({"name", "description", "seeds", "defaults", "experiment", "method"})
 SHARED_KEYS = frozenset(
@@ -381,8 +383,6 @@ def _config(
     if values.get("stop") is False:
         values["stop"] = None
     elif values.get("stop") == "env":
-        from ..env.registry import get_spec
-
         values["stop"] = get_spec(values["env"]).threshold
     elif values.get("stop") is not None:
         values["stop"] = float(values["stop"])
