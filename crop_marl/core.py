@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from .crop import ObservationSpec, ObservationType, full_space, make_observation
 from .engine import BLOCKED_BY_AGENT, FELL_IN_HOLE, REACHED_GOAL, GridWorld
-from .grid import OTHER, Layout, extra_starts, free_cells, shortest_path
+from .grid import FIELD, OTHER, Layout, extra_starts
 from .registry import EnvSpec, get_spec
 
 MAX_STEPS_LIMIT = 100_000
@@ -31,9 +31,9 @@ def _starts(layout: Layout, n_agents: int) -> NDArray[np.int64]:
 
 @lru_cache(maxsize=256)
 def _start_cells(layout: Layout) -> NDArray[np.int64]:
-    """Field cells from which a goal can be reached: where random starts may fall."""
-    cells = [c for c in free_cells(layout.grid) if shortest_path(layout.grid, tuple(c)) is not None]
-    return np.array(cells, dtype=np.int64)
+    """(k, 2) Field cells from which a goal can be reached, in reading order: where random starts
+    may fall (one search from the goals, :attr:`Layout.distances`)."""
+    return np.argwhere((layout.grid == FIELD) & (layout.distances >= 0)).astype(np.int64)
 
 
 @lru_cache(maxsize=64)

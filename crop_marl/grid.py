@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -111,6 +112,13 @@ class Layout:
         """The static cell codes this map holds."""
         return frozenset(int(c) for c in np.unique(self.grid))
 
+    @cached_property
+    def distances(self) -> NDArray[np.int64]:
+        """(rows, cols) read-only :func:`goal_distances` of this map, computed once."""
+        dist = goal_distances(self.grid)
+        dist.setflags(write=False)
+        return dist
+
 
 def parse_layout(text: str, source: str = "<string>") -> Layout:
     """Decode and validate a drawn map.
@@ -158,9 +166,13 @@ def parse_layout(text: str, source: str = "<string>") -> Layout:
     codes[codes == AGENT] = FIELD
     layout = Layout(codes, starts.astype(np.int64), Path(source).stem)
     for r, c in starts:
-        if shortest_path(codes, (int(r), int(c))) is None:
+        if layout.distances[r, c] < 0:
             raise LayoutError(source, "agent cannot reach any goal", int(r) + 1, int(c) + 1)
     return layout
+
+
+MAX_LAYOUT_BYTES = 1 << 20
+"""Largest layout file read: a 101x101 map is ~10 KB; anything far larger is not a layout."""
 
 
 def load_layout(path: str | Path) -> Layout:
@@ -168,10 +180,23 @@ def load_layout(path: str | Path) -> Layout:
 
     Raises:
         FileNotFoundError: no such file.
-        LayoutError: see :func:`parse_layout`.
+        LayoutError: a file that is not UTF-8 text or too large, or see :func:`parse_layout`.
     """
     path = Path(path)
-    return parse_layout(path.read_text(encoding="utf-8-sig"), str(path))  # a BOM is not a cell
+    with path.open("rb") as f:
+        data = f.read(MAX_LAYOUT_BYTES + 1)
+    if len(data) > MAX_LAYOUT_BYTES:
+        raise LayoutError(
+            str(path), f"{len(data):,}+ bytes is no layout (at most {MAX_LAYOUT_BYTES:,})"
+        )
+    try:
+        text = data.decode("utf-8-sig")  # a BOM is not a cell
+    except UnicodeDecodeError as err:
+        raise LayoutError(
+            str(path),
+            f"not a text layout: byte 0x{data[err.start]:02x} at offset {err.start} is not UTF-8",
+        ) from None
+    return parse_layout(text, str(path))
 
 
 def shortest_path(grid: NDArray[np.int8], start: tuple[int, int]) -> int | None:
@@ -193,10 +218,44 @@ def shortest_path(grid: NDArray[np.int8], start: tuple[int, int]) -> int | None:
     return None
 
 
+def goal_distances(grid: NDArray[np.int8]) -> NDArray[np.int64]:
+    """(rows, cols) fewest moves from each cell to any goal without entering a hole; −1 where
+    there is none (walls, holes, cut-off cells); 0 on goals.
+
+    One breadth-first search from all goals at once answers every start: O(cells), where a
+    :func:`shortest_path` from each free cell is O(cells²). Moves are symmetric, so a cell's
+    distance from the goals is its distance to them; a path never needs to cross a goal (the
+    episode ends there), so the search grows only through Field cells. For every Field cell it
+    equals ``shortest_path(grid, cell)`` (tested).
+    """
+    rows, cols = grid.shape
+    flat = grid.ravel()
+    dist = np.full(rows * cols, -1, dtype=np.int64)
+    goals = np.flatnonzero(flat == GOAL)
+    dist[goals] = 0
+    passable = (flat == FIELD).tolist()
+    out = dist.tolist()  # Python lists: item access on arrays costs more than the search
+    queue = deque(goals.tolist())
+    while queue:
+        i = queue.popleft()
+        r, c = divmod(i, cols)
+        d = out[i] + 1
+        for j, inside in (
+            (i - cols, r > 0),
+            (i + cols, r < rows - 1),
+            (i - 1, c > 0),
+            (i + 1, c < cols - 1),
+        ):
+            if inside and passable[j] and out[j] < 0:
+                out[j] = d
+                queue.append(j)
+    return np.array(out, dtype=np.int64).reshape(rows, cols)
+
+
 def optimal_return(layout: Layout) -> int:
     """The best undiscounted return of the first agent alone: 50 − shortest path to a goal."""
-    steps = shortest_path(layout.grid, (int(layout.starts[0, 0]), int(layout.starts[0, 1])))
-    assert steps is not None, "validated layouts always reach a goal"
+    steps = int(layout.distances[int(layout.starts[0, 0]), int(layout.starts[0, 1])])
+    assert steps >= 0, "validated layouts always reach a goal"
     return GOAL_REWARD + STEP_REWARD * steps
 
 
@@ -213,14 +272,14 @@ def extra_starts(layout: Layout, n_agents: int) -> NDArray[np.int64]:
     """
     starts = [tuple(int(v) for v in s) for s in layout.starts[:n_agents]]
     taken = set(starts)
-    grid = layout.grid
+    grid, dist = layout.grid, layout.distances
     for c in range(1, grid.shape[1] - 1):
         if len(starts) >= n_agents:
             break
         for r in range(1, grid.shape[0] - 1):
             if len(starts) >= n_agents:
                 break
-            if grid[r, c] == FIELD and (r, c) not in taken and shortest_path(grid, (r, c)):
+            if grid[r, c] == FIELD and (r, c) not in taken and dist[r, c] > 0:
                 starts.append((r, c))
                 taken.add((r, c))
     if len(starts) < n_agents:
