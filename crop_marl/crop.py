@@ -48,6 +48,12 @@ Pos = tuple[int, int]
 DEFAULT_MOVES: tuple[Pos, ...] = ((-1, 0), (0, 1), (1, 0), (0, -1))
 HOLEY_OBJECTS: tuple[int, ...] = (WALL, FIELD, GOAL, HOLE)
 OFFSET_BOUND = MAX_SIDE - 1
+MAX_RHO = MAX_SIDE - 1
+"""Largest Radius ρ: a (2ρ+1)-window then covers the largest layout from any of its cells."""
+MAX_ETA = MAX_SIDE * MAX_SIDE
+"""Largest Object η: the cells of the largest layout (more only repeats the farthest)."""
+MAX_MOVES = (2 * MAX_SIDE - 1) ** 2
+"""Most Action moves: every offset that can land inside the largest layout."""
 
 
 def full_space(shape: tuple[int, int]) -> Box:
@@ -203,7 +209,7 @@ class Full(ObservationType):
         return np.array(full_obs, dtype=OBS_DTYPE)
 
 
-def _pair(name: str, value: Any) -> Pos:
+def _pair(name: str, value: Any, high: int) -> Pos:
     if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
         value = (value, value)
     if (
@@ -213,6 +219,11 @@ def _pair(name: str, value: Any) -> Pos:
         or min(value) < 0
     ):
         raise ValueError(f"{name} must be an integer >= 0 or a pair of them, got {value!r}")
+    if max(value) > high:
+        raise ValueError(
+            f"{name} must be at most {high} (that already covers the largest layout, "
+            f"{MAX_SIDE}x{MAX_SIDE}), got {value!r}"
+        )
     return int(value[0]), int(value[1])
 
 
@@ -222,10 +233,10 @@ class Radius(ObservationType):
 
     rho: Pos = (2, 2)
     name: ClassVar[str] = "radius"
-    params: ClassVar[dict[str, str]] = {"rho": "int >= 0 or (rows, cols), default 2"}
+    params: ClassVar[dict[str, str]] = {"rho": f"int in [0, {MAX_RHO}] or (rows, cols), default 2"}
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "rho", _pair("rho", self.rho))
+        object.__setattr__(self, "rho", _pair("rho", self.rho, MAX_RHO))
 
     def space(self, full: Box, agent: Any = None) -> Box:
         return Box(0, MAX_CODE, shape=(2 * self.rho[0] + 1, 2 * self.rho[1] + 1), dtype=OBS_DTYPE)
@@ -255,6 +266,11 @@ class Action(ObservationType):
                 ok = False
         if not ok:
             raise ValueError(f"moves must be a non-empty list of (drow, dcol) pairs, got {moves!r}")
+        if len(moves) > MAX_MOVES or max(max(abs(d) for d in m) for m in moves) > OFFSET_BOUND:
+            raise ValueError(
+                f"moves must be at most {MAX_MOVES:,} pairs with |drow|, |dcol| <= {OFFSET_BOUND}"
+                f" (what can land inside the largest layout), got {len(moves):,} pairs"
+            )
         object.__setattr__(self, "moves", moves)
 
     def space(self, full: Box, agent: Any = None) -> Box:
@@ -295,7 +311,7 @@ class Object(ObservationType):
     objects: tuple[int, ...] | None = None
     name: ClassVar[str] = "object"
     params: ClassVar[dict[str, str]] = {
-        "eta": "int >= 1, default 1",
+        "eta": f"int in [1, {MAX_ETA}], default 1",
         "objects": "list of wall/field/goal/hole/other, default: all the env holds",
     }
 
@@ -306,6 +322,11 @@ class Object(ObservationType):
             or self.eta < 1
         ):
             raise ValueError(f"eta must be an integer >= 1, got {self.eta!r}")
+        if self.eta > MAX_ETA:
+            raise ValueError(
+                f"eta must be at most {MAX_ETA} (the cells of the largest layout, "
+                f"{MAX_SIDE}x{MAX_SIDE}), got {self.eta!r}"
+            )
         if self.objects is not None:
             if isinstance(self.objects, str) or not self.objects:
                 raise ValueError(f"objects must be a non-empty list of types, got {self.objects!r}")
