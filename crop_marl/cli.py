@@ -175,30 +175,53 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _error_line(err: BaseException) -> str:
+    from .rundir import fs_error_line
+
+    return fs_error_line(err) if isinstance(err, OSError) and err.filename else str(err)
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    """Each run on each env; a run or env that fails is named with the reason, the rest go on
+    (exit status 2 if any failed)."""
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
-    from .train import evaluate_run
+    from .train import evaluate_run, load_run
 
-    table = Table(title=f"evaluation of {args.run_dir}")
-    for col in ("env", "episodes", "return", "per agent", "success", "holes", "collisions"):
-        table.add_column(col)
     det = None if args.deterministic is None else args.deterministic == "greedy"
-    for target in args.env:
-        result = evaluate_run(args.run_dir, target, args.episodes, det, args.seed)
-        per_agent = " ".join(f"{r:.1f}" for r in result.agent_returns)
-        table.add_row(
-            target,
-            str(len(result.lengths)),
-            f"{result.mean_return:.2f}",
-            per_agent,
-            f"{result.success_rate:.0%}",
-            f"{result.hole_rate:.0%}",
-            f"{result.collisions_per_episode:.2f}",
-        )
-    Console().print(table)
-    return 0
+    failed = 0
+    for run_dir in args.run_dir:
+        try:
+            loaded = load_run(run_dir, trust_pickle=args.trust_pickle)
+        except (OSError, ValueError) as err:
+            print(f"crop-marl evaluate: error: {_error_line(err)}", file=sys.stderr)
+            failed += 1
+            continue
+        table = Table(title=f"evaluation of {escape(str(run_dir))}")
+        for col in ("env", "episodes", "return", "per agent", "success", "holes", "collisions"):
+            table.add_column(col)
+        for target in args.env:
+            try:
+                result = evaluate_run(run_dir, target, args.episodes, det, args.seed, loaded=loaded)
+            except (OSError, ValueError) as err:
+                print(f"crop-marl evaluate: error: {_error_line(err)}", file=sys.stderr)
+                failed += 1
+                continue
+            per_agent = " ".join(f"{r:.1f}" for r in result.agent_returns)
+            table.add_row(
+                escape(target),
+                str(len(result.lengths)),
+                f"{result.mean_return:.2f}",
+                per_agent,
+                f"{result.success_rate:.0%}",
+                f"{result.hole_rate:.0%}",
+                f"{result.collisions_per_episode:.2f}",
+            )
+        if table.row_count:
+            Console().print(table)
+    return 2 if failed else 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -267,7 +290,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--exact-out",
         dest="out_is_parent",
         action="store_false",
-        help="use --out itself as the run directory",
+        help="use --out itself as the run directory (a folder that holds anything but a previous "
+        "run's files is refused, never replaced)",
     )
     p.add_argument(
         "--vec",
@@ -286,8 +310,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_train, out_is_parent=True)
 
-    p = sub.add_parser("evaluate", help="evaluate a finished run on any envs")
-    p.add_argument("run_dir")
+    from .rundir import TRUST_PICKLE_HELP
+
+    p = sub.add_parser("evaluate", help="evaluate finished runs on any envs")
+    p.add_argument("run_dir", nargs="+", help="finished run directories (one or more)")
     p.add_argument(
         "--env",
         action="append",
@@ -299,6 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--actions", dest="deterministic", choices=["greedy", "sampled"], default=None)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--trust-pickle", action="store_true", help=TRUST_PICKLE_HELP)
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("demo", help="the paper's headline result in a few minutes")
@@ -319,8 +346,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"crop-marl {args.command}: error: {err}", file=sys.stderr)
+    except (ValueError, OSError) as err:  # bad input, or a filesystem fault (named by path)
+        print(f"crop-marl {args.command}: error: {_error_line(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"crop-marl {args.command}: interrupted", file=sys.stderr)

@@ -12,6 +12,11 @@
   ``--heatmap RUN_DIR ...`` draws the given runs instead, on their training and evaluating envs.
 - ``report.md`` — the claims C1-C8 (:mod:`crop_marl.claims`), a table per experiment, the methods'
   observation parameters, and IQM statistics when ``rliable`` is installed.
+
+A run that cannot be read (a corrupt config.json, metrics.csv or model.zip) is left out and named
+with the reason in the report's notes; the report goes on with the others. Models for heatmaps
+are loaded without unpickling (:meth:`crop_marl.rundir.RunDir.load_model`); ``--trust-pickle``
+uses SB3's loader, which runs any code a crafted model.zip holds.
 """
 
 from __future__ import annotations
@@ -19,8 +24,9 @@ from __future__ import annotations
 import argparse
 import math
 import re
+import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -167,22 +173,26 @@ def plot_curves(experiment: str, methods: dict[str, list[RunData]], path: Path) 
 
 
 def heatmap_panels(
-    run: RunData, targets: str = "first"
+    run: RunData, targets: str = "first", trust_pickle: bool = False
 ) -> tuple[list[tuple[str, dict[str, Any], Any]], list[str]]:
     """Action-map panels of a finished run, and a note for each env it cannot act on.
 
     Args:
         targets: ``"first"`` — its first evaluating env; ``"all"`` — its training env and every
             evaluating env.
+        trust_pickle: load the model with SB3's unpickling loader (runs code in the file).
+
+    Raises:
+        FileNotFoundError, RunDirError: the run's model cannot be loaded (naming the file).
     """
     from .evaluate import sb3_policy
     from .heatmap import action_map
     from .parallel_env import GridParallelEnv
+    from .rundir import RunDir
     from .train import _check_space
-    from .train import load_run as load_model
 
     assert run.run_dir is not None
-    config, model = load_model(run.run_dir)
+    config, model = RunDir(run.run_dir).load_model(trust_pickle=trust_pickle)
     envs: list[tuple[str, dict[str, Any]]] = []
     if targets == "all":
         envs.append((f"{config.env} (training)", config.env_options()))
@@ -191,7 +201,11 @@ def heatmap_panels(
     policy = sb3_policy(model)
     panels, notes = [], []
     for name, options in envs:
-        space = GridParallelEnv(**options).core.observation_space
+        try:
+            space = GridParallelEnv(**options).core.observation_space
+        except ValueError as err:  # e.g. a layout file that is not where the run saw it
+            notes.append(f"{run.run_dir.name} not drawn on {name}: {err}")
+            continue
         reason = _check_space(model.observation_space, space, name)
         if reason:
             notes.append(f"{run.run_dir.name} not drawn on {name}: {reason}")
@@ -202,10 +216,20 @@ def heatmap_panels(
     return panels, notes
 
 
+UNREADABLE_MODEL = "no heatmap, the run cannot be read: "
+
+
+def _unreadable(err: BaseException) -> str:
+    from .rundir import fs_error_line
+
+    return fs_error_line(err) if isinstance(err, OSError) and err.filename else str(err)
+
+
 def experiment_heatmaps(
-    experiment: str, methods: dict[str, list[RunData]], path: Path
+    experiment: str, methods: dict[str, list[RunData]], path: Path, trust_pickle: bool = False
 ) -> tuple[Path | None, list[str]]:
-    """Full vs Radius (first finished seed of each) on the experiment's first evaluating env."""
+    """Full vs Radius (first finished seed of each whose model loads) on the experiment's first
+    evaluating env; a note names each run left out and why."""
     from .heatmap import save_action_maps
 
     panels, notes = [], []
@@ -214,9 +238,15 @@ def experiment_heatmaps(
         if not runs:
             notes.append(f"no finished {m} run in {experiment}: its heatmap is left out")
             continue
-        p, n = heatmap_panels(runs[0], "first")
-        panels += p
-        notes += n
+        for run in runs:
+            try:
+                p, n = heatmap_panels(run, "first", trust_pickle=trust_pickle)
+            except (OSError, ValueError) as err:
+                notes.append(f"{UNREADABLE_MODEL}{run.run_dir}: {_unreadable(err)}")
+                continue
+            panels += p
+            notes += n
+            break
     if not panels:
         return None, notes
     return save_action_maps(panels, path), notes
@@ -437,17 +467,20 @@ def build_report(
     heatmap_runs: Sequence[str | Path] | None = None,
     heatmaps: bool = True,
     claims: bool = True,
+    trust_pickle: bool = False,
+    on_note: Callable[[str], None] | None = None,
 ) -> Path:
     """Write the report of the runs under ``root`` into ``out`` (default ``root/report``).
 
     ``claims=False`` leaves out the paper's claims (for experiments that are not the paper's).
+    Runs that cannot be read, and ``heatmap_runs`` that are not finished runs, are left out and
+    named in the report's notes (and passed to ``on_note``).
 
     Returns:
         The path of report.md.
 
     Raises:
-        FileNotFoundError: no run directories under ``root``, or a ``heatmap_runs`` entry that
-            is not a finished run.
+        FileNotFoundError: no run directories under ``root``.
     """
     from . import __version__
 
@@ -502,7 +535,7 @@ def build_report(
         ]
         if heatmaps and not heatmap_runs:
             path, n = experiment_heatmaps(
-                experiment, methods, out / f"heatmaps_{_safe(experiment)}.png"
+                experiment, methods, out / f"heatmaps_{_safe(experiment)}.png", trust_pickle
             )
             notes += n
             if path is not None:
@@ -521,10 +554,14 @@ def build_report(
 
         md += ["## Action heatmaps", ""]
         for run_dir in heatmap_runs:
-            run = load_run(run_dir)
-            if not run.finished:
-                raise FileNotFoundError(f"{run_dir} is not a finished run (no 'done' marker)")
-            panels, n = heatmap_panels(run, "all")
+            try:
+                run = load_run(run_dir)
+                if not run.finished:
+                    raise FileNotFoundError(f"{run_dir} is not a finished run (no 'done' marker)")
+                panels, n = heatmap_panels(run, "all", trust_pickle=trust_pickle)
+            except (OSError, ValueError) as err:
+                notes.append(f"{UNREADABLE_MODEL}{run_dir}: {_unreadable(err)}")
+                continue
             notes += n
             if panels:
                 path = save_action_maps(panels, out / f"heatmap_{_safe(Path(run_dir).name)}.png")
@@ -550,9 +587,15 @@ def build_report(
         for r in not_done:
             why = f"failed: {r.error}" if r.error else "unfinished (no `done`; a sweep reruns it)"
             md.append(f"- `{r.experiment}/{r.run_dir.name if r.run_dir else r.method}`: {why}")
-        md += [f"- unreadable: {p}" for p in problems]
+        md += [f"- unreadable, left out: {p}" for p in problems]
         md += [f"- {n}" for n in notes]
         md.append("")
+    if on_note is not None:
+        for line in [f"unreadable, left out: {p}" for p in problems]:
+            on_note(line)
+        for line in notes:
+            if line.startswith(UNREADABLE_MODEL):
+                on_note(line)
     path = out / "report.md"
     path.write_text("\n".join(md), encoding="utf-8")
     return path
@@ -567,6 +610,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         heatmap_runs=args.heatmap,
         heatmaps=not args.no_heatmaps,
         claims=not args.no_claims,
+        trust_pickle=args.trust_pickle,
+        on_note=lambda line: print(f"crop-marl report: warning: {line}", file=sys.stderr),
     )
     console = Console()
     console.print(f"wrote {path}")
@@ -603,6 +648,9 @@ def add_parser(subparsers: Any) -> None:
         action="store_true",
         help="leave out the paper's claims (for experiments that are not the paper's)",
     )
+    from .rundir import TRUST_PICKLE_HELP
+
+    p.add_argument("--trust-pickle", action="store_true", help=TRUST_PICKLE_HELP)
     p.set_defaults(func=cmd_report)
 
 

@@ -1,8 +1,10 @@
 """Results of runs, read back from their directories, and the statistics reports draw from them.
 
 Everything here reads only what :func:`crop_marl.train.train` saved (config.json, metrics.csv,
-summary.json, the ``done`` marker, an ``error.txt`` a sweep left) and is pure numpy afterwards, so
-the claim checker and the tests can build :class:`RunData` tables of their own.
+summary.json, the ``done`` marker, an ``error.txt`` a sweep left; through
+:class:`crop_marl.rundir.RunDir`) and is pure numpy afterwards, so the claim checker and the tests
+can build :class:`RunData` tables of their own. A run that cannot be read is named with the
+reason and left out; the others are read on.
 
 Conventions:
 
@@ -19,8 +21,6 @@ Conventions:
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -29,6 +29,9 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+from .rundir import RunDir
+from .rundir import read_metrics as read_metrics  # re-exported: the file format is RunDir's
 
 VALIDATION = "validation"
 
@@ -182,76 +185,44 @@ def group(runs: Iterable[RunData]) -> dict[str, dict[str, list[RunData]]]:
 # -- reading run directories --------------------------------------------------------------------
 
 
-def read_metrics(path: Path, strict: bool = True) -> dict[str, NDArray[np.float64]]:
-    """metrics.csv as column → values.
-
-    Args:
-        strict: raise on a malformed row; otherwise stop at it (an unfinished run may end in a
-            half-written line).
-
-    Raises:
-        ValueError: a malformed file (strict), naming the file and line.
-    """
-    columns: dict[str, list[float]] = {}
-    with path.open(newline="", encoding="utf-8") as f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        if not header or "steps" not in header:
-            raise ValueError(f"{path}: no header with a 'steps' column")
-        for name in header:
-            columns[name] = []
-        for line_no, row in enumerate(reader, start=2):
-            try:
-                if len(row) != len(header):
-                    raise ValueError(f"{len(row)} fields, the header has {len(header)}")
-                values = [float(v) for v in row]
-            except ValueError as err:
-                if strict:
-                    raise ValueError(f"{path}, line {line_no}: {err}") from None
-                break
-            for name, v in zip(header, values, strict=True):
-                columns[name].append(v)
-    return {k: np.asarray(v, dtype=float) for k, v in columns.items()}
-
-
 def load_run(run_dir: str | Path, experiment: str | None = None) -> RunData:
     """One run directory as :class:`RunData` (finished or not).
 
     Raises:
         FileNotFoundError: no config.json.
-        ValueError: unreadable files of a finished run.
+        ValueError: unreadable files of a finished run (naming the file and the reason).
     """
     from .registry import get_spec
 
-    run_dir = Path(run_dir)
-    config_file = run_dir / "config.json"
-    if not config_file.is_file():
+    run = RunDir(run_dir)
+    run_dir = run.path
+    if not run.config_file.is_file():
         raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
-    data = json.loads(config_file.read_text(encoding="utf-8"))
+    data = run.read_config()
     config = data["config"]
-    finished = (run_dir / "done").is_file()
-    metrics_file = run_dir / "metrics.csv"
-    if metrics_file.is_file():
-        metrics = read_metrics(metrics_file, strict=finished)
+    finished = run.is_finished()
+    if run.metrics_file.is_file():
+        metrics = run.read_metrics(strict=finished)
     elif finished:
         raise ValueError(f"{run_dir} is marked done but has no metrics.csv")
     else:
         metrics = {"steps": np.zeros(0), ret(VALIDATION): np.zeros(0)}
-    summary = json.loads((run_dir / "summary.json").read_text()) if finished else {}
+    if ret(VALIDATION) not in metrics:
+        raise ValueError(f"{run.metrics_file}: no '{ret(VALIDATION)}' column")
+    summary = run.read_summary() if finished else {}
+    for key, kind in (("wall_seconds", (int, float)), ("skipped_eval_envs", dict)):
+        if key in summary and not isinstance(summary[key], kind):
+            raise ValueError(f"{run.summary_file}: {key!r} is {summary[key]!r}")
     labels = tuple(
         k[: -len("/return")] for k in metrics if k.endswith("/return") and k != ret(VALIDATION)
     )
     threshold = summary.get("threshold")
-    if threshold is None:
+    if not isinstance(threshold, (int, float)) or isinstance(threshold, bool):
         try:
             threshold = get_spec(config["env"]).threshold
-        except ValueError:
+        except (ValueError, OSError):  # a layout file that is not where the run saw it
             threshold = math.nan
-    error_file = run_dir / "error.txt"
-    error = None
-    if error_file.is_file():
-        lines = [x for x in error_file.read_text(errors="replace").splitlines() if x.strip()]
-        error = lines[-1].strip() if lines else "error.txt is empty"
+    error = run.error_line()
     stop = config.get("stop")
     return RunData(
         experiment=experiment or run_dir.parent.name,
@@ -283,7 +254,10 @@ def find_run_dirs(root: str | Path) -> list[tuple[str, Path]]:
     found: list[tuple[str, Path]] = []
     for child in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
         if (child / "config.json").is_file():
-            env = json.loads((child / "config.json").read_text())["config"]["env"]
+            try:
+                env = RunDir(child).read_config()["config"]["env"]
+            except (OSError, ValueError):  # load_runs names it when it reads it
+                env = child.name
             found.append((Path(env).stem, child))
             continue
         for run in sorted(p for p in child.iterdir() if p.is_dir() and not p.name.startswith(".")):
@@ -293,7 +267,8 @@ def find_run_dirs(root: str | Path) -> list[tuple[str, Path]]:
 
 
 def load_runs(root: str | Path) -> tuple[list[RunData], list[str]]:
-    """Every run under ``root`` (see :func:`find_run_dirs`) and a note per one that can't be read.
+    """Every run under ``root`` (see :func:`find_run_dirs`) and a note per one that can't be read
+    (``"<run_dir>: <reason>"``), the others read on.
 
     Raises:
         FileNotFoundError: ``root`` is not a folder, or holds no run directories.
@@ -310,6 +285,7 @@ def load_runs(root: str | Path) -> tuple[list[RunData], list[str]]:
     for experiment, run_dir in dirs:
         try:
             runs.append(load_run(run_dir, experiment))
-        except (OSError, ValueError, KeyError) as err:
-            problems.append(f"{run_dir}: {err}")
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            reason = str(err) if str(run_dir) in str(err) else f"{run_dir}: {err}"
+            problems.append(reason)
     return runs, problems

@@ -12,13 +12,21 @@ not finished yet into ``DIR/<experiment>/<run_name>``:
   process dies, and holds an exclusive lock (``DIR/<experiment>/.<run_name>.lock``) while it trains,
   so neither an orphan nor a second sweep on the same folder can write into a run another process
   is redoing.
-- A run that fails leaves ``error.txt`` (the traceback) in its directory; the others go on, the
-  sweep ends with a summary and exit status 1, and the next invocation retries it.
+- A run that fails leaves ``error.txt`` (the traceback, then the failure in one line) in its
+  directory; the others go on, the sweep ends with a summary and exit status 1, and the next
+  invocation retries it. Filesystem faults are such failures too, named by path; one that no
+  later run can escape — a full disk, a read-only one — stops the scheduling of new runs, and
+  the sweep ends with its summary listing the runs it did not start. A worker reports its failure
+  through a pipe as well, so a failure is recorded even where ``error.txt`` cannot be written.
 - ``--backend ray``: the same runs as Ray tasks of one CPU each, on a local Ray instance or the
   cluster at ``--address``. Each task trains in a temporary folder on its node and sends the run
   directory back, which the sweep moves into place in one rename — so the cluster needs no shared
   filesystem, only crop-marl installed on its nodes. Ray is the optional extra
-  ``pip install "crop-marl[ray]"``.
+  ``pip install "crop-marl[ray]"``. A local instance goes down with the sweep, also when the sweep
+  is SIGKILLed: its task processes at once, its dashboard and runtime-env agents within about a
+  minute (measured with Ray 2.61); ``ray stop`` ends every Ray process of the machine at once.
+  Ray keeps each instance's logs under ``/tmp/ray/session_*``. A task's temporary folder that a
+  killed task left behind is removed by the next task on that node.
 
 The resolved spec (every run's full config) is written to ``DIR/spec.json``; a previous one that
 differs is kept as ``DIR/spec.<time>.json``.
@@ -27,6 +35,7 @@ differs is kept as ``DIR/spec.<time>.json``.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import fnmatch
 import io
 import json
@@ -48,17 +57,30 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from .argtypes import positive_float, positive_int
+from .rundir import (
+    RunDir,
+    RunDirError,
+    RunLock,
+    check_path,
+    fills_the_disk,
+    fs_error_line,
+    fsync_dir,
+    fsync_file,
+    is_finished,
+    write_atomic,
+)
 
 if TYPE_CHECKING:  # the CLI imports this module for every command: keep torch out of it
     from .sweep_spec import PlannedRun, SweepSpec
     from .train import RunConfig
 
 BACKENDS = ("local", "ray")
-ERROR_FILE = "error.txt"
+ERROR_FILE = RunDir.ERROR
 EXIT_FAILED = 1
 EXIT_ORPHANED = 70
 EXIT_BUSY = 75
 POLL_SECONDS = 0.5
+TEMP_PREFIX = "crop-marl-ray-"
 
 
 class BackendUnavailable(RuntimeError):
@@ -70,10 +92,12 @@ class Outcome:
     """What became of one run in this invocation."""
 
     run: PlannedRun
-    status: str  # "done", "failed", "busy"
+    status: str  # "done", "failed", "busy", "not started"
     seconds: float = 0.0
     message: str = ""
     summary: dict[str, Any] | None = None
+    stops_sweep: bool = False
+    """A failure no later run can escape (a full or read-only disk): start no more runs."""
 
 
 @dataclass
@@ -86,6 +110,8 @@ class SweepResult:
     outcomes: list[Outcome] = field(default_factory=list)
     mismatched: list[str] = field(default_factory=list)
     interrupted: bool = False
+    stopped: str | None = None
+    """Why the sweep started no more runs (a full or read-only disk), if it stopped early."""
 
     def count(self, status: str) -> int:
         return sum(o.status == status for o in self.outcomes)
@@ -94,7 +120,8 @@ class SweepResult:
     def exit_code(self) -> int:
         if self.interrupted:
             return 130
-        return 0 if self.count("failed") == 0 and self.count("busy") == 0 else 1
+        unfinished = self.count("failed") + self.count("busy") + self.count("not started")
+        return 0 if unfinished == 0 else 1
 
 
 def default_workers() -> int:
@@ -118,49 +145,27 @@ def select(runs: list[PlannedRun], only: Sequence[str] | None) -> list[PlannedRu
 
 
 def lock_path(out: Path, run: PlannedRun) -> Path:
-    return out / run.experiment / f".{run.config.run_name}.lock"
+    """The run's lock file (the same one ``crop-marl train`` takes for that folder)."""
+    return RunDir(run.run_dir(out)).lock_file
 
 
-class RunLock:
-    """An exclusive, non-blocking ``flock`` on a file beside a run directory.
-
-    The kernel drops it when its holder dies, however it dies. Lock files are never deleted
-    (deleting them would race with a process about to lock them). Without ``fcntl`` (Windows)
-    locking is a no-op.
-    """
-
-    def __init__(self, path: Path):
-        self.path = path
-        self._fd: int | None = None
-
-    def acquire(self) -> bool:
-        try:
-            import fcntl
-        except ImportError:
-            return True
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            return False
-        self._fd = fd
-        return True
-
-    def release(self) -> None:
-        if self._fd is not None:
-            os.close(self._fd)  # closing the descriptor releases the flock
-            self._fd = None
+def failure_line(err: BaseException) -> str:
+    """A failure in one line: a filesystem fault by its path, anything else by its type."""
+    if isinstance(err, OSError):
+        return fs_error_line(err)
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[-1] if text else ''}".rstrip(": ")
 
 
-def write_error(run_dir: Path, text: str) -> Path:
-    from .train import write_atomic
-
-    run_dir.mkdir(parents=True, exist_ok=True)
-    path = run_dir / ERROR_FILE
-    write_atomic(path, text if text.endswith("\n") else text + "\n")
-    return path
+def record_error(run_dir: Path, text: str) -> str | None:
+    """Write ``error.txt``; None when written, else why it could not be (the sweep goes on)."""
+    try:
+        RunDir(run_dir).write_error(text)
+    except (OSError, ValueError) as err:
+        return (
+            f"{ERROR_FILE} not written: {fs_error_line(err) if isinstance(err, OSError) else err}"
+        )
+    return None
 
 
 def last_line(text: str) -> str:
@@ -184,22 +189,35 @@ def _exit_with_parent() -> None:
     threading.Thread(target=watch, name="crop-marl-parent-watch", daemon=True).start()
 
 
-def _local_worker(config: RunConfig, run_dir: str, lock_file: str) -> None:
-    """Body of one worker process: lock, train, and on failure write error.txt."""
+def _local_worker(config: RunConfig, run_dir: str, report: Any) -> None:
+    """Body of one worker process: lock, train, and on failure write error.txt.
+
+    Whatever fails — the lock file, training, error.txt itself — ends as exit status
+    EXIT_FAILED with ``{"line": ..., "stops_sweep": ...}`` sent through ``report`` (a pipe's
+    sending end), so the sweep records it even where nothing can be written.
+    """
     _exit_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the sweep process stops its workers itself
-    lock = RunLock(Path(lock_file))
-    if not lock.acquire():
-        sys.exit(EXIT_BUSY)
+    code = EXIT_FAILED
+    lock = None
     try:
-        from .train import train
+        lock = RunDir(run_dir).lock()
+        if not lock.acquire():
+            code = EXIT_BUSY
+        else:
+            from .train import train
 
-        train(config, run_dir)
-    except Exception:
-        write_error(Path(run_dir), traceback.format_exc())
-        sys.exit(EXIT_FAILED)
+            train(config, run_dir, lock=False)  # we hold the lock, also while writing error.txt
+            code = 0
+    except Exception as err:
+        line = failure_line(err)
+        unwritten = record_error(Path(run_dir), f"{traceback.format_exc()}\n{line}\n")
+        with contextlib.suppress(OSError, ValueError):
+            report.send({"line": line, "note": unwritten, "stops_sweep": fills_the_disk(err)})
     finally:
-        lock.release()
+        if lock is not None:
+            lock.release()
+    sys.exit(code)
 
 
 def _context(start: bool = False) -> Any:
@@ -217,24 +235,44 @@ def _context(start: bool = False) -> Any:
     return multiprocessing.get_context("spawn")
 
 
-def _local_outcome(run: PlannedRun, out: Path, exitcode: int | None, seconds: float) -> Outcome:
-    from .train import is_finished
+def _not_started(run: PlannedRun, cause: Outcome) -> Outcome:
+    return Outcome(run, "not started", 0.0, f"{cause.run.key} found the disk full or read-only")
 
+
+def _finished_outcome(run: PlannedRun, run_dir: Path, seconds: float) -> Outcome:
+    try:
+        return Outcome(run, "done", seconds, summary=RunDir(run_dir).read_summary())
+    except (OSError, ValueError) as err:
+        line = fs_error_line(err) if isinstance(err, OSError) else str(err)
+        return Outcome(run, "failed", seconds, f"finished, but its summary is unreadable: {line}")
+
+
+def _local_outcome(
+    run: PlannedRun,
+    out: Path,
+    exitcode: int | None,
+    seconds: float,
+    report: dict[str, Any] | None = None,
+) -> Outcome:
     run_dir = run.run_dir(out)
     if exitcode == 0 and is_finished(run_dir):
-        summary = json.loads((run_dir / "summary.json").read_text())
-        return Outcome(run, "done", seconds, summary=summary)
+        return _finished_outcome(run, run_dir, seconds)
     if exitcode == EXIT_BUSY:
         return Outcome(run, "busy", seconds, "another process holds this run's lock")
-    error = run_dir / ERROR_FILE
-    if exitcode == EXIT_FAILED and error.is_file():
-        return Outcome(run, "failed", seconds, last_line(error.read_text()))
+    if exitcode == EXIT_FAILED and report is not None:
+        message = report["line"] + (f" ({report['note']})" if report.get("note") else "")
+        return Outcome(run, "failed", seconds, message, stops_sweep=bool(report["stops_sweep"]))
+    error_line = RunDir(run_dir).error_line() if exitcode == EXIT_FAILED else None
+    if error_line is not None:
+        return Outcome(run, "failed", seconds, error_line)
     if exitcode is not None and exitcode < 0:
         why = f"worker killed by signal {signal.Signals(-exitcode).name}"
+        if exitcode == -signal.SIGKILL:
+            why += " (out of memory?)"
     else:
         why = f"worker ended with exit status {exitcode} and no {ERROR_FILE}"
-    write_error(run_dir, why + " (out of memory?)" if exitcode == -signal.SIGKILL else why)
-    return Outcome(run, "failed", seconds, why)
+    unwritten = record_error(run_dir, why)
+    return Outcome(run, "failed", seconds, why + (f" ({unwritten})" if unwritten else ""))
 
 
 def run_local(
@@ -243,32 +281,44 @@ def run_local(
     """Run ``runs`` in at most ``workers`` worker processes; report each as it ends."""
     ctx = _context()
     pending = deque(runs)
-    running: dict[Any, tuple[Any, PlannedRun, float]] = {}
+    running: dict[Any, tuple[Any, PlannedRun, float, Any]] = {}
     try:
         while pending or running:
             while pending and len(running) < workers:
                 run = pending.popleft()
+                receive, send = ctx.Pipe(duplex=False)
                 proc = ctx.Process(
                     target=_local_worker,
-                    args=(run.config, str(run.run_dir(out)), str(lock_path(out, run))),
+                    args=(run.config, str(run.run_dir(out)), send),
                     name=f"crop-marl {run.key}",
                 )
                 proc.start()
-                running[proc.sentinel] = (proc, run, time.perf_counter())
+                send.close()  # the worker holds its own copy
+                running[proc.sentinel] = (proc, run, time.perf_counter(), receive)
             ready = multiprocessing.connection.wait(list(running), timeout=POLL_SECONDS)
             for sentinel in ready:
-                proc, run, t0 = running.pop(sentinel)
+                proc, run, t0, receive = running.pop(sentinel)
                 proc.join()
-                on_outcome(_local_outcome(run, out, proc.exitcode, time.perf_counter() - t0))
+                report = None
+                with contextlib.suppress(EOFError, OSError):
+                    if receive.poll():
+                        report = receive.recv()
+                receive.close()
+                outcome = _local_outcome(run, out, proc.exitcode, time.perf_counter() - t0, report)
+                on_outcome(outcome)
+                if outcome.stops_sweep:
+                    while pending:  # nothing more can be written there: start no more runs
+                        on_outcome(_not_started(pending.popleft(), outcome))
             on_outcome(None)  # a tick, for the ETA
     finally:
-        for proc, _, _ in running.values():  # only on an interrupt or an error of the sweep itself
+        for proc, _, _, _ in running.values():  # only on an interrupt or an error of the sweep
             proc.terminate()
-        for proc, _, _ in running.values():
+        for proc, _, _, receive in running.values():
             proc.join(10)
             if proc.is_alive():
                 proc.kill()
                 proc.join()
+            receive.close()
 
 
 # -- the Ray backend ----------------------------------------------------------------------------
@@ -291,45 +341,105 @@ def _pack(folder: Path) -> bytes:
     return buf.getvalue()
 
 
+_TEMP_LOCK = ".crop-marl-task.lock"
+
+
+def _remove_stale_temp(root: Path) -> None:
+    """Remove the temporary folders of Ray tasks that were killed: ours by name, with a lock
+    file inside that no live task holds."""
+    for folder in root.glob(f"{TEMP_PREFIX}*"):
+        lock = RunLock(folder / _TEMP_LOCK)
+        if folder.is_symlink() or not (folder / _TEMP_LOCK).is_file():
+            continue
+        try:
+            if not lock.acquire():
+                continue  # a live task's
+        except OSError:
+            continue
+        try:
+            shutil.rmtree(folder, ignore_errors=True)
+        finally:
+            lock.release()
+
+
 def _ray_train(config: RunConfig) -> dict[str, Any]:
-    """A Ray task: train in a temporary folder on this node, return the run directory packed."""
+    """A Ray task: train in a temporary folder on this node, return the run directory packed.
+
+    The folder holds a lock while the task lives, so a later task can tell a folder left by a
+    killed one (removed) from a running one's.
+    """
     from .train import train
 
-    tmp = Path(tempfile.mkdtemp(prefix="crop-marl-"))
+    root = Path(tempfile.gettempdir())
+    _remove_stale_temp(root)
+    tmp = Path(tempfile.mkdtemp(prefix=TEMP_PREFIX, dir=root))
+    lock = RunLock(tmp / _TEMP_LOCK)
+    lock.acquire()
     run_dir = tmp / config.run_name
     error = None
     try:
-        train(config, run_dir)
-    except Exception:
-        error = traceback.format_exc()
-    try:
+        try:
+            train(config, run_dir)
+        except Exception as err:
+            error = f"{traceback.format_exc()}\n{failure_line(err)}\n"
         archive = _pack(run_dir) if run_dir.is_dir() else None
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+        lock.release()
     return {"error": error, "archive": archive}
+
+
+def _discard(folder: Path) -> None:
+    """Remove a run folder that holds only run files (RunDir's rule); refuse anything else."""
+    run = RunDir(folder)
+    foreign = run.foreign_entries()
+    if foreign:
+        raise RunDirError(
+            f"refusing to replace {folder}: it holds {', '.join(foreign[:5])}, which crop-marl "
+            "did not write; move them away"
+        )
+    run.clear()
+    folder.rmdir()
 
 
 def install(archive: bytes | None, run_dir: Path, error: str | None = None) -> None:
     """Put a packed run directory at ``run_dir`` in one rename (with ``error.txt`` if it failed).
 
-    The caller holds the run's lock, so no one else installs into the same place.
+    The caller holds the run's lock, so no one else installs into the same place. The files are
+    fsynced before the rename and the folder after it. A ``run_dir`` already there is replaced
+    only if it holds nothing but run files.
+
+    Raises:
+        RunDirError: ``run_dir`` holds files crop-marl did not write.
+        OSError: a filesystem fault.
     """
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     for stale in run_dir.parent.glob(f".{run_dir.name}.incoming*"):  # a sweep killed mid-install
-        shutil.rmtree(stale, ignore_errors=True)
+        with contextlib.suppress(RunDirError, OSError):
+            _discard(stale)
     incoming = run_dir.with_name(f".{run_dir.name}.incoming{os.getpid()}")
     incoming.mkdir()
-    if archive is not None:
-        with tarfile.open(fileobj=io.BytesIO(archive), mode="r:gz") as tar:
-            if hasattr(tarfile, "data_filter"):
-                tar.extractall(incoming, filter="data")
-            else:  # Python < 3.11.4
-                tar.extractall(incoming)  # noqa: S202 - our own archive
-    if error is not None:
-        write_error(incoming, error)
-    if run_dir.exists():
-        shutil.rmtree(run_dir)
-    os.replace(incoming, run_dir)
+    try:
+        if archive is not None:
+            with tarfile.open(fileobj=io.BytesIO(archive), mode="r:gz") as tar:
+                if hasattr(tarfile, "data_filter"):
+                    tar.extractall(incoming, filter="data")
+                else:  # Python < 3.11.4
+                    tar.extractall(incoming)  # noqa: S202 - our own archive
+        if error is not None:
+            RunDir(incoming).write_error(error)
+        for folder, _, files in os.walk(incoming):
+            for name in files:
+                fsync_file(Path(folder) / name)
+            fsync_dir(Path(folder))
+        if run_dir.exists() or run_dir.is_symlink():
+            _discard(run_dir)
+        os.replace(incoming, run_dir)
+    except BaseException:
+        with contextlib.suppress(RunDirError, OSError):
+            _discard(incoming)
+        raise
+    fsync_dir(run_dir.parent)
 
 
 def run_ray(
@@ -358,7 +468,12 @@ def run_ray(
     try:
         for run in runs:
             lock = RunLock(lock_path(out, run))
-            if not lock.acquire():
+            try:
+                acquired = lock.acquire()
+            except OSError as err:
+                on_outcome(Outcome(run, "failed", 0.0, fs_error_line(err)))
+                continue
+            if not acquired:
                 on_outcome(Outcome(run, "busy", 0.0, "another process holds this run's lock"))
                 continue
             in_flight[task.remote(run.config)] = (run, lock, time.perf_counter())
@@ -367,9 +482,16 @@ def run_ray(
             for ref in ready:
                 run, lock, t0 = in_flight.pop(ref)
                 try:
-                    on_outcome(_ray_outcome(ray, ref, run, out, time.perf_counter() - t0))
+                    outcome = _ray_outcome(ray, ref, run, out, time.perf_counter() - t0)
                 finally:
                     lock.release()
+                on_outcome(outcome)
+                if outcome.stops_sweep:  # nothing more can be written there
+                    for other, (skipped, other_lock, _) in list(in_flight.items()):
+                        ray.cancel(other, force=True)
+                        other_lock.release()
+                        del in_flight[other]
+                        on_outcome(_not_started(skipped, outcome))
             on_outcome(None)
     finally:
         for ref, (_, lock, _) in in_flight.items():
@@ -385,13 +507,19 @@ def _ray_outcome(ray: Any, ref: Any, run: PlannedRun, out: Path, seconds: float)
         result = ray.get(ref)
     except Exception as err:  # the task's worker died, the node was lost, ...
         text = f"ray task failed: {type(err).__name__}: {err}"
-        write_error(run_dir, text)
-        return Outcome(run, "failed", seconds, last_line(text))
-    install(result["archive"], run_dir, result["error"])
+        unwritten = record_error(run_dir, text)
+        message = last_line(text) + (f" ({unwritten})" if unwritten else "")
+        return Outcome(run, "failed", seconds, message)
+    try:
+        install(result["archive"], run_dir, result["error"])
+    except (OSError, RunDirError) as err:
+        line = fs_error_line(err) if isinstance(err, OSError) else str(err)
+        unwritten = record_error(run_dir, line)
+        message = line + (f" ({unwritten})" if unwritten else "")
+        return Outcome(run, "failed", seconds, message, stops_sweep=fills_the_disk(err))
     if result["error"] is not None:
         return Outcome(run, "failed", seconds, last_line(result["error"]))
-    summary = json.loads((run_dir / "summary.json").read_text())
-    return Outcome(run, "done", seconds, summary=summary)
+    return _finished_outcome(run, run_dir, seconds)
 
 
 # -- the sweep ----------------------------------------------------------------------------------
@@ -399,8 +527,6 @@ def _ray_outcome(ray: Any, ref: Any, run: PlannedRun, out: Path, seconds: float)
 
 def write_resolved_spec(out: Path, resolved: dict[str, Any]) -> Path:
     """``out/spec.json``; a previous one that differs is kept as ``spec.<time>.json``."""
-    from .train import write_atomic
-
     out.mkdir(parents=True, exist_ok=True)
     path = out / "spec.json"
     text = json.dumps(resolved, indent=2, default=str)
@@ -419,9 +545,9 @@ def config_mismatch(run: PlannedRun, run_dir: Path) -> str | None:
     from .sweep_spec import json_roundtrip
 
     try:
-        saved = json.loads((run_dir / "config.json").read_text())["config"]
-    except (OSError, ValueError, KeyError):
-        return "its config.json cannot be read"
+        saved = RunDir(run_dir).read_config()["config"]
+    except (OSError, ValueError) as err:
+        return f"its config.json cannot be read ({err})"
     planned = json_roundtrip(run.config.to_json())
     diffs = [
         f"{k} {saved.get(k)!r} (planned {v!r})" for k, v in planned.items() if saved.get(k) != v
@@ -445,12 +571,14 @@ def run_sweep(
 
     Raises:
         SpecError: a bad spec, ``seeds`` or ``steps_scale``.
-        ValueError: a bad backend or worker count.
+        ValueError: a bad backend, worker count or ``out``.
         BackendUnavailable: ``backend="ray"`` without ray installed.
+        OSError: ``out`` cannot be written at all (before any run starts).
         KeyboardInterrupt: after stopping the workers (finished runs stay finished).
     """
     from rich.console import Console
 
+    out = check_path(out, "--out")
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     if workers is not None and workers < 1:
@@ -460,12 +588,12 @@ def run_sweep(
     elif backend == "local" and not dry_run:
         _context(start=True)  # before our own torch import below, which it then overlaps
 
+    from rich.markup import escape
+
     from .sweep_spec import load_spec
-    from .train import is_finished
 
     console = console or Console(stderr=True, soft_wrap=True)  # whole lines in logs
     spec = spec if not isinstance(spec, (str, Path)) else load_spec(spec)
-    out = Path(out)
     all_runs = spec.runs(seeds=seeds, steps_scale=steps_scale)
     runs = select(all_runs, only)
     if not runs:
@@ -481,9 +609,14 @@ def run_sweep(
         if diff:
             result.mismatched.append(f"{r.key}: {diff}")
     workers = workers or default_workers()
+    if not dry_run:  # first, so that an --out that cannot be written is the only line printed
+        write_resolved_spec(
+            out,
+            spec.resolved(all_runs, seeds=seeds, steps_scale=steps_scale, only=list(only or [])),
+        )
     console.print(
-        f"[bold]sweep {spec.name}[/] → {out}: {len(runs)} runs, {len(finished)} finished, "
-        f"{len(todo)} to run on {backend} backend"
+        f"[bold]sweep {escape(spec.name)}[/] → {escape(str(out))}: {len(runs)} runs, "
+        f"{len(finished)} finished, {len(todo)} to run on {backend} backend"
         + (f" ({min(workers, len(todo))} workers)" if backend == "local" and todo else "")
     )
     if dry_run:
@@ -493,12 +626,8 @@ def run_sweep(
                 if r in finished
                 else ("unfinished" if r.run_dir(out).exists() else "new")
             )
-            console.print(f"  {r.key}  [{state}]  steps {r.config.steps:,}")
+            console.print(f"  {escape(r.key)}  {escape(f'[{state}]')}  steps {r.config.steps:,}")
         return result
-    write_resolved_spec(
-        out,
-        spec.resolved(all_runs, seeds=seeds, steps_scale=steps_scale, only=list(only or [])),
-    )
     if todo:
         _execute(todo, out, workers, backend, address, result, console)
     print_result(result, console)
@@ -533,6 +662,8 @@ def _execute(
     def on_outcome(outcome: Outcome | None) -> None:
         if outcome is not None:
             result.outcomes.append(outcome)
+            if outcome.stops_sweep and result.stopped is None:
+                result.stopped = outcome.message
             progress.advance(task)
             progress.console.print(_outcome_line(outcome))
         done_now = len(result.outcomes)
@@ -561,42 +692,63 @@ def _duration(seconds: float) -> str:
 
 
 def _outcome_line(o: Outcome) -> str:
+    from rich.markup import escape
+
+    key = escape(o.run.key)
     if o.status == "done" and o.summary:
-        final = o.summary["final"]
+        final = o.summary.get("final", {})
         evals = "  ".join(
-            f"{k.split('/')[0]} {v:.1f}"
+            f"{escape(k.split('/')[0])} {v:.1f}"
             for k, v in final.items()
             if k.endswith("/return") and not k.startswith("validation/")
         )
+        validation = final.get("validation/return", float("nan"))
         return (
-            f"[green]done[/]   {o.run.key}  {o.summary['steps']:,} steps  "
-            f"validation {final['validation/return']:.1f}  {evals}  ({_duration(o.seconds)})"
+            f"[green]done[/]   {key}  {o.summary.get('steps', 0):,} steps  "
+            f"validation {validation:.1f}  {evals}  ({_duration(o.seconds)})"
         )
     colour = "red" if o.status == "failed" else "yellow"
-    return f"[{colour}]{o.status}[/] {o.run.key}: {o.message}"
+    return f"[{colour}]{o.status}[/] {key}: {escape(o.message)}"
 
 
 def print_result(result: SweepResult, console: Any) -> None:
+    from rich.markup import escape
+
     done, failed, busy = result.count("done"), result.count("failed"), result.count("busy")
+    skipped = result.count("not started")
     finished = result.already_done + done
     head = "interrupted" if result.interrupted else "sweep finished"
+    if result.stopped is not None:
+        head = "sweep stopped"
     console.print(
         f"[bold]{head}[/]: {finished}/{result.selected} runs finished "
         f"({result.already_done} before, {done} now), {failed} failed, {busy} busy"
+        + (f", {skipped} not started" if skipped else "")
     )
+    if result.stopped is not None:
+        console.print(
+            f"  [red]stopped[/]: {escape(result.stopped)}; no more runs were started (free "
+            "space or choose another --out, then run the same command)"
+        )
     for o in result.outcomes:
+        key = escape(o.run.key)
         if o.status == "failed":
-            console.print(f"  [red]failed[/] {o.run.key}: {o.message}")
-            console.print(f"         see {o.run.run_dir(result.out) / ERROR_FILE}")
+            console.print(f"  [red]failed[/] {key}: {escape(o.message)}")
+            error = o.run.run_dir(result.out) / ERROR_FILE
+            with contextlib.suppress(OSError):
+                if error.is_file():
+                    console.print(f"         see {escape(str(error))}")
         elif o.status == "busy":
-            console.print(f"  [yellow]busy[/] {o.run.key}: {o.message}; run the sweep again later")
+            console.print(
+                f"  [yellow]busy[/] {key}: {escape(o.message)}; run the sweep again later"
+            )
     if failed:
         console.print("  the same command retries the failed runs (their directories are cleared)")
     if result.interrupted:
         console.print("  the same command resumes; finished runs are kept")
     for line in result.mismatched:
         console.print(
-            f"  [yellow]note[/] finished run {line}; kept as is — a finished run is never "
+            f"  [yellow]note[/] finished run {escape(line)}; kept as is — a finished run is never "
             "redone (use another --out for the new config)"
         )
 
@@ -672,4 +824,4 @@ def add_parser(subparsers: Any) -> None:
     p.set_defaults(func=cmd_sweep)
 
 
-__all__ = ["add_parser", "run_sweep", "SweepResult", "Outcome", "RunLock", "select"]
+__all__ = ["add_parser", "run_sweep", "SweepResult", "Outcome", "RunLock", "select", "install"]

@@ -41,7 +41,8 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from .train import ALGOS, RunConfig
+from .rundir import check_name, finite
+from .train import ALGOS, MAX_SEED, RunConfig
 
 TOP_KEYS = frozenset({"name", "description", "seeds", "defaults", "experiment", "method"})
 SHARED_KEYS = frozenset(
@@ -60,6 +61,8 @@ _POSITIVE_INT = (
     "max_steps",
 )
 _BOOL = ("random_start", "eval_deterministic", "rad_eval_augment", "fast_torch")
+MAX_SEEDS = 1000
+"""Seeds a spec may run (the paper: 8)."""
 
 
 class SpecError(ValueError):
@@ -107,9 +110,11 @@ class SweepSpec:
             SpecError: a bad ``seeds``/``steps_scale``, or a config RunConfig rejects.
         """
         if seeds is not None and (
-            isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1
+            isinstance(seeds, bool) or not isinstance(seeds, int) or not 1 <= seeds <= MAX_SEEDS
         ):
-            raise SpecError(f"{self.source}: --seeds must be a positive integer, got {seeds!r}")
+            raise SpecError(
+                f"{self.source}: --seeds must be an integer in [1, {MAX_SEEDS}], got {seeds!r}"
+            )
         if not (
             isinstance(steps_scale, (int, float)) and math.isfinite(steps_scale) and steps_scale > 0
         ):
@@ -240,14 +245,19 @@ def _keys(table: dict[str, Any], allowed: frozenset[str], source: str, where: st
 
 
 def _seeds(value: Any, source: str) -> tuple[int, ...]:
-    if _is_int(value) and value >= 1:
+    if _is_int(value) and 1 <= value <= MAX_SEEDS:
         return tuple(range(value))
-    listed = isinstance(value, list) and value and all(_is_int(v) and v >= 0 for v in value)
+    listed = (
+        isinstance(value, list)
+        and 0 < len(value) <= MAX_SEEDS
+        and all(_is_int(v) and 0 <= v <= MAX_SEED for v in value)
+    )
     if listed and len(set(value)) == len(value):
         return tuple(value)
     raise SpecError(
-        f"{_where(source, 'the top level', 'seeds')}: expected a count >= 1 (seeds 0..N-1) or a "
-        f"list of distinct integers >= 0, got {value!r}"
+        f"{_where(source, 'the top level', 'seeds')}: expected a count >= 1 (seeds 0..N-1, at "
+        f"most {MAX_SEEDS}) or a list of at most {MAX_SEEDS} distinct integers in "
+        f"[0, {MAX_SEED}], got {value!r}"
     )
 
 
@@ -255,17 +265,13 @@ def _is_int(v: Any) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
 
-def _is_name(v: Any) -> bool:
-    return isinstance(v, str) and bool(v) and "/" not in v and not v.startswith(".")
-
-
 # key -> (accepts the value, what is allowed): the checks RunConfig.validate does not make
 _CHECKS: dict[str, tuple[Callable[[Any], bool], str]] = {
     **{k: (lambda v: _is_int(v) and v >= 1, "a positive integer") for k in _POSITIVE_INT},
     **{k: (lambda v: isinstance(v, bool), "true or false") for k in _BOOL},
     "stop": (
-        lambda v: (isinstance(v, (int, float)) and not isinstance(v, bool)) or v in ("env", False),
-        'a return to stop at, "env" (the env\'s threshold) or false (no stop)',
+        lambda v: finite(v) or (isinstance(v, (str, bool)) and v in ("env", False)),
+        'a return to stop at (a finite number), "env" (the env\'s threshold) or false (no stop)',
     ),
     "eval_envs": (
         lambda v: isinstance(v, list) and all(isinstance(x, (str, dict)) for x in v),
@@ -274,13 +280,17 @@ _CHECKS: dict[str, tuple[Callable[[Any], bool], str]] = {
     "hyperparams": (lambda v: isinstance(v, dict), "a table of SB3 keyword arguments"),
     "algo": (lambda v: v in ALGOS, f"one of {', '.join(ALGOS)}"),
     "env": (lambda v: isinstance(v, str) and bool(v), "a registered env name or a layout file"),
-    "name": (_is_name, "a non-empty string without '/' that does not start with '.'"),
 }
 
 
 def _fields(table: dict[str, Any], source: str, where: str) -> None:
     for key, value in table.items():
-        if key in _CHECKS:
+        if key == "name":  # a folder (experiments) or part of one's key: say what is wrong
+            try:
+                check_name(value, "the name")
+            except ValueError as err:
+                raise SpecError(f"{_where(source, where, key)}: {err}") from None
+        elif key in _CHECKS:
             ok, allowed = _CHECKS[key]
             if not ok(value):
                 raise SpecError(f"{_where(source, where, key)}: expected {allowed}, got {value!r}")
@@ -310,7 +320,14 @@ def _experiment(
         raise SpecError(f"{source}: {where}: missing key 'env' (e.g. \"HoleyGrid\")")
     _fields(table, source, where)
     out = dict(table)
-    out.setdefault("name", Path(out["env"]).stem)
+    if "name" not in out:
+        try:
+            out["name"] = check_name(Path(out["env"]).stem, "the experiment's folder")
+        except ValueError as err:
+            raise SpecError(
+                f"{_where(source, where, 'env')}: {err} (it defaults to the env's file name); "
+                "give the [[experiment]] a 'name'"
+            ) from None
     chosen = out.setdefault("methods", list(methods))
     if not isinstance(chosen, list) or not chosen or not all(isinstance(m, str) for m in chosen):
         raise SpecError(

@@ -1,13 +1,10 @@
 """One training run with the paper's protocol: config → vector env → PPO/A2C → run directory.
 
-A run directory holds::
-
-    config.json    everything needed to rerun it (package versions and seed included)
-    metrics.csv    one row per evaluation: steps, wall time, every return
-    tb/            TensorBoard events (SB3's logger plus the evaluation returns)
-    model.zip      the final model
-    summary.json   final figures (returns, steps to threshold, time spent evaluating)
-    done           written last: a directory without it is unfinished and is redone
+The run directory's files and every read and write of them are :mod:`crop_marl.rundir`'s
+(config.json, metrics.csv, tb/, model.zip, summary.json, and ``done`` written last). A config is
+checked whole before anything is written (:meth:`RunConfig.validate`): field types and bounds,
+hyperparameter types against the algorithm's signature and a trial construction of the model,
+every evaluating env built, and the rollout buffer's size against this machine's memory.
 
 Evaluation (:class:`ProtocolEval`) runs at the start, every ``eval_every`` steps and at the end,
 without training: the Validation Return on the training env and the Evaluation Return on each of
@@ -19,12 +16,13 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import json
+import inspect
 import math
 import os
 import platform
-import shutil
 import time
+import types
+import typing
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from importlib import metadata
@@ -39,11 +37,23 @@ from .crop import Composed, ObservationType, make_observation
 from .evaluate import EvalResult, run_episodes, sb3_policy
 from .parallel_env import GridParallelEnv
 from .registry import get_spec
+from .rundir import RunBusy, RunDir, check_name, finite, named_errors
+from .rundir import is_finished as is_finished  # re-exported: the run-dir API lives in rundir
+from .rundir import write_atomic as write_atomic
 from .vec import BACKENDS, make_vec_env
 
 ALGOS = ("ppo", "a2c")
 EVAL_SEED = 1_000_003
 """Evaluation episodes of a run with seed s reset with seeds EVAL_SEED·(s+1) + e."""
+MAX_SEED = 2**32 - 1
+"""numpy's global seeding (which SB3 does) takes seeds below 2**32."""
+MAX_N_ENVS = 1024
+"""Env copies a run may step (the paper: 4); each is stepped in turn by one process."""
+MAX_THREADS = 1024
+MAX_EVAL_EPISODES = 100_000
+"""Episodes per evaluation (the protocols use 1 and 100)."""
+MEMORY_SHARE = 0.5
+"""A run's rollout buffer may take at most this share of the machine's memory."""
 
 
 @dataclass
@@ -56,7 +66,8 @@ class EvalTarget:
 
     @property
     def label(self) -> str:
-        label = self.env
+        """The metrics prefix: the env's name (a layout file's stem) and its options."""
+        label = _env_label(self.env)
         if self.n_agents is not None:
             label += f"@{self.n_agents}a"
         if self.random_start is not None:
@@ -88,6 +99,11 @@ class EvalTarget:
                     f"eval env {value!r}: options are n_agents=N and random_start=0|1, got {item!r}"
                 )
         return cls(name, **kwargs)
+
+
+def _env_label(env: str) -> str:
+    """A registered name as is; a layout file path by its stem (a label holds no '/')."""
+    return Path(env).stem if ("/" in env or "\\" in env or Path(env).suffix) else env
 
 
 @dataclass
@@ -136,33 +152,85 @@ class RunConfig:
     vec: str = "supersuit"
     fast_torch: bool = True
 
-    def validate(self) -> None:
-        """Raises ValueError naming the first bad field."""
+    def check_fields(self) -> None:
+        """The checks that need no env: each field's type and bounds, the hyperparameters'
+        names and types (against the algorithm's signature), the observation spec.
+
+        Raises:
+            ValueError: naming the first bad field, its value and what is allowed.
+        """
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
+        if not _is_int(self.seed) or not 0 <= self.seed <= MAX_SEED:
+            raise ValueError(f"seed must be an integer in [0, {MAX_SEED}], got {self.seed!r}")
+        bounds = {"n_envs": MAX_N_ENVS, "threads": MAX_THREADS}
         for name in ("steps", "n_envs", "eval_every", "threads"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            if not _is_int(value) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        if not isinstance(self.fast_torch, bool):
-            raise ValueError(f"fast_torch must be true or false, got {self.fast_torch!r}")
+            if value > bounds.get(name, value):
+                raise ValueError(f"{name} must be at most {bounds[name]}, got {value!r}")
+        if self.stop is not None and not finite(self.stop):
+            raise ValueError(
+                f"stop must be a finite number (the Validation Return to stop at) or None, "
+                f"got {self.stop!r}"
+            )
+        for name in ("n_agents", "max_steps"):
+            value = getattr(self, name)
+            if value is not None and (not _is_int(value) or value < 1):
+                raise ValueError(f"{name} must be a positive integer or None, got {value!r}")
+        if self.eval_episodes is not None and (
+            not _is_int(self.eval_episodes) or not 1 <= self.eval_episodes <= MAX_EVAL_EPISODES
+        ):
+            raise ValueError(
+                f"eval_episodes must be >= 1 (an integer, at most {MAX_EVAL_EPISODES:,}) or None, "
+                f"got {self.eval_episodes!r}"
+            )
+        for name in ("random_start", "rad_eval_augment", "fast_torch"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if self.eval_deterministic is not None and not isinstance(self.eval_deterministic, bool):
+            raise ValueError(
+                f"eval_deterministic must be true, false or None, got {self.eval_deterministic!r}"
+            )
         if self.vec not in BACKENDS:
             raise ValueError(f"vec must be one of {BACKENDS}, got {self.vec!r}")
-        if not isinstance(self.hyperparams, dict):
-            raise ValueError(f"hyperparams must be a mapping, got {self.hyperparams!r}")
-        accepted = _algo_parameters(self.algo)
-        unknown = sorted(set(self.hyperparams) - accepted)
-        if unknown:
-            raise ValueError(
-                f"hyperparams {unknown} are not {self.algo.upper()} arguments; "
-                f"known: {', '.join(sorted(accepted))}"
-            )
-        if self.eval_episodes is not None and self.eval_episodes < 1:
-            raise ValueError(f"eval_episodes must be >= 1, got {self.eval_episodes!r}")
+        if self.eval_envs is not None and not isinstance(self.eval_envs, list):
+            raise ValueError(f"eval_envs must be a list of envs or None, got {self.eval_envs!r}")
+        check_hyperparams(self.algo, self.hyperparams)
         make_observation(self.observation)
-        get_spec(self.env)
+
+    def validate(self) -> None:
+        """Everything a run needs, checked before anything is written or trained.
+
+        :meth:`check_fields`, then: the training env and every evaluating env are built (layout
+        files read, agent counts fitted), run name and eval labels checked as names, the rollout
+        buffer sized against this machine's memory, and the model constructed once with the
+        hyperparameters (what SB3 rejects only when it builds the networks).
+
+        Raises:
+            ValueError: naming the first bad field, its value and what is allowed.
+        """
+        self.check_fields()
+        env = GridParallelEnv(**self.env_options())
+        check_name(self.run_name, f"run name (from env {self.env!r})")
+        labels = {"validation": "the training env"}
         for target in self.targets():
-            get_spec(target.env)
+            label = target.label
+            check_name(label, f"eval env {target.env!r} gives the label")
+            if label in labels:
+                raise ValueError(
+                    f"eval env {target.env!r} has the label {label!r}, as {labels[label]} has; "
+                    "each evaluating env needs a label of its own"
+                )
+            labels[label] = f"eval env {target.env!r}"
+            try:
+                GridParallelEnv(**self.target_options(target))
+            except ValueError as err:
+                raise ValueError(f"eval env {target.env!r}: {err}") from None
+        space = env.core.observation_space
+        check_memory(self, space, self.n_envs * env.core.n_agents)
+        build_model(self, space, env.action_space(env.possible_agents[0]))
 
     def targets(self) -> list[EvalTarget]:
         names = get_spec(self.env).evaluate_on if self.eval_envs is None else self.eval_envs
@@ -218,22 +286,197 @@ class RunConfig:
         return cls(**data)
 
 
-def _algo_parameters(algo: str) -> set[str]:
-    """The keyword arguments an SB3 algorithm takes, less those a run sets itself."""
-    import inspect
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
 
+
+def algo_class(algo: str) -> Any:
+    """The SB3 class of ``"ppo"`` or ``"a2c"``."""
     from stable_baselines3 import A2C, PPO
 
-    cls = {"ppo": PPO, "a2c": A2C}[algo]
-    return set(inspect.signature(cls.__init__).parameters) - {
-        "self",
-        "policy",
-        "env",
-        "seed",
-        "device",
-        "verbose",
-        "_init_setup_model",
-    }
+    return {"ppo": PPO, "a2c": A2C}[algo]
+
+
+_SET_BY_THE_RUN = frozenset(
+    {"self", "policy", "env", "seed", "device", "verbose", "_init_setup_model"}
+)
+_COUNTS = frozenset({"n_steps", "batch_size", "n_epochs", "stats_window_size"})
+"""Integer hyperparameters that must be >= 1 (n_steps = 0 makes learn() loop forever)."""
+
+
+def _algo_parameters(algo: str) -> dict[str, inspect.Parameter]:
+    """The keyword arguments an SB3 algorithm takes, less those a run sets itself."""
+    parameters = inspect.signature(algo_class(algo).__init__).parameters
+    return {k: p for k, p in parameters.items() if k not in _SET_BY_THE_RUN}
+
+
+def _accepts(annotation: Any, value: Any) -> bool | None:
+    """Whether a JSON/TOML ``value`` fits a signature annotation; None when it cannot tell.
+
+    A config value is JSON, so it is never a callable (schedules) or a class.
+    """
+    if annotation is inspect.Parameter.empty or isinstance(annotation, (str, typing.ForwardRef)):
+        return None
+    if annotation is None or annotation is type(None):
+        return value is None
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        answers = [_accepts(a, value) for a in typing.get_args(annotation)]
+        if any(a is True for a in answers):
+            return True
+        return False if all(a is False for a in answers) else None
+    if annotation is bool:
+        return isinstance(value, bool)
+    if annotation is int:
+        return _is_int(value)
+    if annotation is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if annotation is str:
+        return isinstance(value, str)
+    if annotation is dict or origin is dict:
+        return isinstance(value, dict)
+    if annotation is list or origin is list:
+        return isinstance(value, list)
+    from collections.abc import Callable
+
+    if origin is Callable or origin is type or annotation is type:
+        return False
+    return None
+
+
+def _describe(annotation: Any) -> str:
+    """What a config may give for an annotation, in words."""
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        parts = [_describe(a) for a in typing.get_args(annotation)]
+        return " or ".join(p for p in dict.fromkeys(parts) if p)
+    names = {bool: "true/false", int: "an integer", float: "a number", str: "a string"}
+    if annotation in names:
+        return names[annotation]
+    if annotation is None or annotation is type(None):
+        return "null"
+    if annotation is dict or origin is dict:
+        return "a table"
+    if annotation is list or origin is list:
+        return "a list"
+    return ""
+
+
+def check_hyperparams(algo: str, hyperparams: Any) -> None:
+    """Names and types of SB3 keyword overrides, against the algorithm's signature.
+
+    Integers that count (``n_steps``, ``batch_size``, ``n_epochs``) must be >= 1, numbers must be
+    finite. What the signature cannot say (e.g. a ``policy_kwargs`` table's contents) is left to
+    the trial construction in :meth:`RunConfig.validate`.
+
+    Raises:
+        ValueError: naming the hyperparameter, its value and what the algorithm takes.
+    """
+    if not isinstance(hyperparams, dict):
+        raise ValueError(f"hyperparams must be a mapping, got {hyperparams!r}")
+    parameters = _algo_parameters(algo)
+    unknown = sorted(set(hyperparams) - set(parameters))
+    if unknown:
+        raise ValueError(
+            f"hyperparams {unknown} are not {algo.upper()} arguments; "
+            f"known: {', '.join(sorted(parameters))}"
+        )
+    for key, value in hyperparams.items():
+        annotation = parameters[key].annotation
+        if _accepts(annotation, value) is False:
+            raise ValueError(
+                f"hyperparams {key!r} must be {_describe(annotation) or 'another type'} "
+                f"({algo.upper()}'s signature), got {value!r}"
+            )
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"hyperparams {key!r} must be a finite number, got {value!r}")
+        if key in _COUNTS and _is_int(value) and value < 1:
+            raise ValueError(f"hyperparams {key!r} must be >= 1, got {value!r}")
+
+
+def _hyperparam(config: RunConfig, key: str) -> Any:
+    """The value of ``key`` a run's model gets: the override, else the algorithm's default."""
+    if key in config.hyperparams:
+        return config.hyperparams[key]
+    return _algo_parameters(config.algo)[key].default
+
+
+def physical_memory() -> int | None:
+    """This machine's memory in bytes (None where the OS does not say)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def check_memory(config: RunConfig, observation_space: Any, slots: int) -> None:
+    """Refuse a run whose rollout buffer would not fit: SB3 allocates it up front as float32,
+    ``n_steps × slots × (observation values + ~8 per-step scalars)``.
+
+    Args:
+        slots: env copies × agents (the policy's batch per step).
+
+    Raises:
+        ValueError: the buffer would take more than :data:`MEMORY_SHARE` of the machine's memory.
+    """
+    n_steps = _hyperparam(config, "n_steps")
+    values = int(np.prod(observation_space.shape))
+    need = n_steps * slots * (values + 8) * 4
+    normalized = config.algo == "ppo" and _hyperparam(config, "normalize_advantage")
+    if normalized and n_steps * slots < 2:  # SB3 asserts this when it builds PPO on the env
+        raise ValueError(
+            f"n_steps x env slots must be > 1 for PPO's advantage normalisation, got "
+            f"{n_steps} x {slots}"
+        )
+    memory = physical_memory()
+    if memory is not None and need > MEMORY_SHARE * memory:
+        raise ValueError(
+            f"the rollout buffer would take {need / 2**30:.1f} GiB (n_steps {n_steps:,} x "
+            f"{slots:,} env slots x {values:,} observation values x 4 bytes), more than "
+            f"{MEMORY_SHARE:.0%} of this machine's {memory / 2**30:.1f} GiB; use fewer env "
+            "copies, a smaller n_steps or a smaller observation"
+        )
+
+
+def build_model(config: RunConfig, observation_space: Any = None, action_space: Any = None) -> Any:
+    """The run's SB3 algorithm as train() configures it, without an env, its weights not
+    initialised.
+
+    The spaces default to those of the run's training env. Used to check hyperparameters (SB3
+    rejects some only when it builds the networks) and to rebuild a saved policy
+    (:meth:`crop_marl.rundir.RunDir.load_model`). Its rollout buffer is for one env slot.
+
+    Raises:
+        ValueError: the algorithm rejects the hyperparameters (its message quoted).
+    """
+    if observation_space is None or action_space is None:
+        env = GridParallelEnv(**config.env_options())
+        observation_space = env.core.observation_space
+        action_space = env.action_space(env.possible_agents[0])
+        check_memory(config, observation_space, 1)
+    hyper = dict(config.hyperparams)
+    # the weights are checked or overwritten, never used: skip the orthogonal initialisation
+    # (QR decompositions, ~90% of the construction's time)
+    kwargs = hyper.get("policy_kwargs")
+    if kwargs is None or (isinstance(kwargs, dict) and "ortho_init" not in kwargs):
+        hyper["policy_kwargs"] = {**(kwargs or {}), "ortho_init": False}
+    try:
+        # what SB3's own load() does: construct without an env, set the spaces, then set up
+        model = algo_class(config.algo)(
+            "MlpPolicy", None, device="cpu", _init_setup_model=False, **hyper
+        )
+        model.observation_space = observation_space
+        model.action_space = action_space
+        model.n_envs = 1
+        model._setup_model()
+    except (AssertionError, TypeError, ValueError, KeyError, RuntimeError) as err:
+        # SB3 checks some arguments with assert; torch rejects bad layer sizes with TypeError
+        text = str(err).strip().splitlines()
+        raise ValueError(
+            f"hyperparams {config.hyperparams!r} are rejected by {config.algo.upper()}: "
+            f"{type(err).__name__}: {text[0] if text else ''}"
+        ) from None
+    return model
 
 
 def use_fused_adam(policy: Any) -> bool:
@@ -318,17 +561,6 @@ def versions() -> dict[str, str]:
     return out
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file, so no reader sees half of it."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-
-
-def is_finished(run_dir: str | Path) -> bool:
-    return (Path(run_dir) / "done").is_file()
-
-
 @dataclass
 class _Target:
     label: str
@@ -356,9 +588,12 @@ class ProtocolEval(BaseCallback):
     Stops training once the Validation Return reaches ``stop`` (when set).
     """
 
-    def __init__(self, config: RunConfig, run_dir: Path, model_space: Any, verbose: int = 0):
+    def __init__(
+        self, config: RunConfig, run_dir: RunDir | str | Path, model_space: Any, verbose: int = 0
+    ):
         super().__init__(verbose)
-        self.config, self.run_dir = config, run_dir
+        self.config = config
+        self.run_dir = run_dir if isinstance(run_dir, RunDir) else RunDir(run_dir)
         seed = EVAL_SEED * (config.seed + 1)
         self.targets: list[_Target] = [self._target("validation", config.env_options(), seed)]
         self.skipped: dict[str, str] = {}
@@ -408,12 +643,16 @@ class ProtocolEval(BaseCallback):
         return row
 
     def _write(self, row: dict[str, float]) -> None:
-        if self._csv is None:
-            self._file = (self.run_dir / "metrics.csv").open("w", newline="", encoding="utf-8")
-            self._csv = csv.DictWriter(self._file, fieldnames=list(row))
-            self._csv.writeheader()
-        self._csv.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
-        self._file.flush()
+        path = self.run_dir.metrics_file
+        with named_errors(path):  # a full disk on a write names no file by itself
+            if self._csv is None:
+                self._file = path.open("w", newline="", encoding="utf-8")
+                self._csv = csv.DictWriter(self._file, fieldnames=list(row))
+                self._csv.writeheader()
+            self._csv.writerow(
+                {k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()}
+            )
+            self._file.flush()
 
     # SB3 calls on_rollout_start after each update, so evaluating there scores the model that
     # exists at that step count; evaluating inside _on_step would score it one update early.
@@ -443,8 +682,14 @@ class ProtocolEval(BaseCallback):
     def _on_training_end(self) -> None:
         if not self._fresh:
             self.evaluate_all()
+        self.close()
+
+    def close(self) -> None:
+        """Close metrics.csv (also when training failed)."""
         if self._csv is not None:
-            self._file.close()
+            with named_errors(self.run_dir.metrics_file):
+                self._file.close()
+            self._csv = None
 
 
 def steps_to_threshold(rows: list[dict[str, float]], key: str, threshold: float) -> float | None:
@@ -456,55 +701,87 @@ def steps_to_threshold(rows: list[dict[str, float]], key: str, threshold: float)
 
 
 def train(
-    config: RunConfig, run_dir: str | Path, progress_bar: bool = False, force: bool = False
+    config: RunConfig,
+    run_dir: str | Path,
+    progress_bar: bool = False,
+    force: bool = False,
+    lock: bool = True,
 ) -> dict[str, Any]:
     """Train one run into ``run_dir`` and return its summary.
 
     A finished ``run_dir`` (with ``done``) is left alone and its summary returned, unless
-    ``force``; an unfinished one is cleared and run from scratch.
+    ``force``; an unfinished one is cleared of its run files and run from scratch. A folder that
+    holds anything else is never touched (:meth:`crop_marl.rundir.RunDir.prepare`).
+
+    Args:
+        lock: hold the run's lock (``.<name>.lock`` beside it, as sweeps do) while training;
+            False when the caller holds it (a sweep worker, which keeps it to write error.txt).
 
     Raises:
-        ValueError: a bad config (naming the field).
+        ValueError: a bad config (naming the field); a folder with files the run did not write.
+        RunBusy: another process holds the run's lock.
+        OSError: a filesystem fault (its path named).
     """
+    config.validate()
+    run = RunDir(run_dir)
+    if run.is_finished() and not force:
+        return run.read_summary()
+    held = run.lock() if lock else None
+    if held is not None and not held.acquire():
+        raise RunBusy(
+            f"{run.path} is being written by another process (it holds {run.lock_file}); wait "
+            "for it to end or choose another --out"
+        )
+    try:
+        if run.is_finished() and not force:  # finished while we waited for the lock
+            return run.read_summary()
+        return _train_into(config, run, progress_bar)
+    finally:
+        if held is not None:
+            held.release()
+
+
+def _train_into(config: RunConfig, run: RunDir, progress_bar: bool) -> dict[str, Any]:
     import torch
-    from stable_baselines3 import A2C, PPO
     from stable_baselines3.common.logger import configure
 
-    config.validate()
-    run_dir = Path(run_dir)
-    if is_finished(run_dir) and not force:
-        return json.loads((run_dir / "summary.json").read_text())
-    if run_dir.exists():
-        shutil.rmtree(run_dir)
-    run_dir.mkdir(parents=True)
+    run.prepare()
     obs_type = GridParallelEnv(**config.env_options()).core.observation
-    write_atomic(
-        run_dir / "config.json",
-        json.dumps(
-            {
-                "config": config.to_json(),
-                "run_name": config.run_name,
-                "method": config.method,
-                "observation": obs_type.describe(),
-                "versions": versions(),
-            },
-            indent=2,
-            default=str,
-        ),
+    run.write_json(
+        run.CONFIG,
+        {
+            "config": config.to_json(),
+            "run_name": config.run_name,
+            "method": config.method,
+            "observation": obs_type.describe(),
+            "versions": versions(),
+        },
     )
     torch.set_num_threads(config.threads)
     venv = make_vec_env(config.env_options(), config.n_envs, config.seed, backend=config.vec)
-    algo = {"ppo": PPO, "a2c": A2C}[config.algo]
-    model = algo("MlpPolicy", venv, seed=config.seed, device="cpu", verbose=0, **config.hyperparams)
-    model.set_logger(configure(str(run_dir / "tb"), ["tensorboard"]))
-    callback = ProtocolEval(config, run_dir, model.observation_space)
-    with fast_torch_learning(model, config.fast_torch):
-        t0 = time.perf_counter()
-        model.learn(total_timesteps=config.steps, callback=callback, progress_bar=progress_bar)
-        wall = time.perf_counter() - t0
-    tmp_model = run_dir / ".model.tmp.zip"
-    model.save(tmp_model)
-    os.replace(tmp_model, run_dir / "model.zip")
+    model = algo_class(config.algo)(
+        "MlpPolicy", venv, seed=config.seed, device="cpu", verbose=0, **config.hyperparams
+    )
+    model.set_logger(configure(str(run.tb_dir), ["tensorboard"]))
+    callback = ProtocolEval(config, run, model.observation_space)
+    try:
+        with fast_torch_learning(model, config.fast_torch):
+            t0 = time.perf_counter()
+            model.learn(total_timesteps=config.steps, callback=callback, progress_bar=progress_bar)
+            wall = time.perf_counter() - t0
+    finally:
+        callback.close()
+        model.logger.close()  # the TensorBoard writer: its events are on disk before done
+    tmp_model = run.temp_model_file
+    try:
+        with named_errors(tmp_model):
+            model.save(tmp_model)
+        with named_errors(run.model_file):
+            os.replace(tmp_model, run.model_file)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp_model.unlink()
+        raise
     final = callback.rows[-1]
     spec = get_spec(config.env)
     summary = {
@@ -525,27 +802,21 @@ def train(
         "final": {k: v for k, v in final.items() if "/" in k},
         "skipped_eval_envs": callback.skipped,
     }
-    write_atomic(run_dir / "summary.json", json.dumps(summary, indent=2))
+    run.write_json(run.SUMMARY, summary)
     venv.close()
-    write_atomic(run_dir / "done", time.strftime("%Y-%m-%dT%H:%M:%S\n"))
+    run.mark_done()
     return summary
 
 
-def load_run(run_dir: str | Path) -> tuple[RunConfig, Any]:
-    """The config and final model of a finished run.
+def load_run(run_dir: str | Path, trust_pickle: bool = False) -> tuple[RunConfig, Any]:
+    """The config and final model of a finished run, loaded without unpickling
+    (:meth:`crop_marl.rundir.RunDir.load_model`; ``trust_pickle`` uses SB3's loader instead).
 
     Raises:
         FileNotFoundError: not a finished run directory.
+        RunDirError: an unreadable config.json or model.zip, naming the file and the reason.
     """
-    from stable_baselines3 import A2C, PPO
-
-    run_dir = Path(run_dir)
-    if not is_finished(run_dir):
-        raise FileNotFoundError(f"{run_dir} is not a finished run (no 'done' marker)")
-    data = json.loads((run_dir / "config.json").read_text())
-    config = RunConfig.from_json(data["config"])
-    model = {"ppo": PPO, "a2c": A2C}[config.algo].load(run_dir / "model.zip", device="cpu")
-    return config, model
+    return RunDir(run_dir).load_model(trust_pickle=trust_pickle)
 
 
 def evaluate_run(
@@ -554,14 +825,21 @@ def evaluate_run(
     episodes: int | None = None,
     deterministic: bool | None = None,
     seed: int = 0,
+    trust_pickle: bool = False,
+    loaded: tuple[RunConfig, Any] | None = None,
 ) -> EvalResult:
     """Evaluate a finished run's final policy on any env.
 
+    Args:
+        loaded: the run's ``(config, model)`` when already loaded (:func:`load_run`).
+
     Raises:
         ValueError: the env's observation space does not match the policy's (e.g. Full
-            Observation on another grid size), said in so many words.
+            Observation on another grid size), said in so many words; an env that cannot be
+            built.
+        RunDirError: an unreadable run (see :func:`load_run`).
     """
-    config, model = load_run(run_dir)
+    config, model = loaded or load_run(run_dir, trust_pickle=trust_pickle)
     target = EvalTarget.parse(target)
     options = config.target_options(target)
     space = GridParallelEnv(**options).core.observation_space

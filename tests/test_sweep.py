@@ -6,6 +6,7 @@ SIGKILLed mid-run and resumed, a failing run, and the Ray backend on a local Ray
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -304,7 +305,8 @@ def test_install_moves_a_packed_run_into_place_in_one_step(tmp_path):
     (src / "done").write_text("x\n")
     dest = tmp_path / "out" / "exp" / "run"
     dest.mkdir(parents=True)
-    (dest / "stale.txt").write_text("from an interrupted attempt")
+    (dest / "error.txt").write_text("from an interrupted attempt")
+    (dest / "config.json").write_text("{}")
     (dest.parent / ".run.incoming123").mkdir()  # left by a sweep killed while installing
     install(_pack(src), dest)
     assert sorted(p.name for p in dest.iterdir()) == ["done", "metrics.csv"]
@@ -368,17 +370,22 @@ def test_tiny_spec_end_to_end_and_a_rerun_redoes_nothing(tmp_path, capsys):
 def test_a_failing_run_is_recorded_the_others_finish_and_the_next_sweep_retries_it(
     tmp_path, capsys
 ):
-    spec = write_spec(
+    path = write_spec(
         tmp_path / "s.toml",
         BASE.replace("seeds = 2", "seeds = 1")
         + """
 [[method]]
 observation = "action"
-hyperparams = { batch_size = 1 }   # PPO refuses it when the model is built
 """,
     )
+    # validation refuses a bad config before a sweep starts; one that goes bad after it (here:
+    # edited in the parsed spec) fails in its worker, which validates again
+    spec = load_spec(path)
+    methods = list(spec.methods)
+    methods[2] = {**methods[2], "hyperparams": {"batch_size": 1}}  # PPO refuses it when built
+    spec = dataclasses.replace(spec, methods=tuple(methods))
     out = tmp_path / "out"
-    assert main(["sweep", str(spec), "--out", str(out), "--workers", "2"]) == 1
+    assert run_sweep(spec, out, workers=2).exit_code == 1
     err = capsys.readouterr().err
     assert "1 failed" in err and "HoleyGrid__action-ppo__s0" in err and "error.txt" in err
     bad = out / "HoleyGrid" / "HoleyGrid__action-ppo__s0"
@@ -389,7 +396,7 @@ hyperparams = { batch_size = 1 }   # PPO refuses it when the model is built
     assert is_finished(out / "HoleyGrid" / "HoleyGrid__radius-ppo__s0")
     first = (bad / "error.txt").stat().st_mtime_ns
 
-    assert main(["sweep", str(spec), "--out", str(out)]) == 1
+    assert run_sweep(spec, out).exit_code == 1
     assert "2 finished, 1 to run" in capsys.readouterr().err
     assert (bad / "error.txt").stat().st_mtime_ns != first  # cleared and retried
 

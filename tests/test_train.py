@@ -18,7 +18,7 @@ import torch
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.logger import Logger
 
-import crop_marl.train as train_module
+import crop_marl.rundir as rundir_module
 from crop_marl.train import (
     EvalTarget,
     ProtocolEval,
@@ -72,7 +72,7 @@ def radius_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     )
     writes: list[tuple[str, set[str]]] = []
     evaluated: list[tuple[int, list[torch.Tensor]]] = []
-    write_atomic, evaluate_all = train_module.write_atomic, ProtocolEval.evaluate_all
+    write_atomic, evaluate_all = rundir_module.write_atomic, ProtocolEval.evaluate_all
 
     def recording_write(path: Path, text: str) -> None:
         writes.append((path.name, {p.name for p in path.parent.iterdir()}))
@@ -83,7 +83,7 @@ def radius_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         return evaluate_all(self)
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(train_module, "write_atomic", recording_write)
+        mp.setattr(rundir_module, "write_atomic", recording_write)
         mp.setattr(ProtocolEval, "evaluate_all", recording_evaluate)
         summary = train(config, run_dir)
     return {
@@ -233,23 +233,26 @@ def test_same_seed_same_metrics_other_seed_other_metrics(tmp_path: Path) -> None
 
 def test_unfinished_run_is_redone_finished_run_left_alone_unless_forced(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
-    run_dir.mkdir()
-    (run_dir / "metrics.csv").write_text("steps\n999999\n")  # a crashed run's leftovers
-    (run_dir / "stale").write_text("")
+    (run_dir / "tb").mkdir(parents=True)
+    # a crashed run's leftovers: run files only (anything else is refused, tests/test_faults.py)
+    (run_dir / "metrics.csv").write_text("steps\n999999\n")
+    (run_dir / ".model.tmp.zip").write_text("half a model")
+    (run_dir / "tb" / "events.out.tfevents.1.host.1.0").write_text("")
     config = RunConfig(observation="radius", steps=512, eval_every=512, **TINY)
 
     summary = train(config, run_dir)
-    assert is_finished(run_dir) and not (run_dir / "stale").exists()
+    assert is_finished(run_dir) and not (run_dir / ".model.tmp.zip").exists()
     assert [r["steps"] for r in read_metrics(run_dir)] == ["0", "512"]
+    assert not (run_dir / "tb" / "events.out.tfevents.1.host.1.0").exists()
 
     done, model = (run_dir / "done").read_text(), (run_dir / "model.zip").read_bytes()
-    (run_dir / "marker").write_text("")
+    (run_dir / "error.txt").write_text("from an earlier attempt\n")
     assert same_json(train(config, run_dir), summary)  # finished: nothing is redone
-    assert (run_dir / "marker").exists() and (run_dir / "done").read_text() == done
+    assert (run_dir / "error.txt").exists() and (run_dir / "done").read_text() == done
     assert (run_dir / "model.zip").read_bytes() == model
 
     train(config, run_dir, force=True)
-    assert is_finished(run_dir) and not (run_dir / "marker").exists()
+    assert is_finished(run_dir) and not (run_dir / "error.txt").exists()
 
 
 # --- early stopping -----------------------------------------------------------------------------
