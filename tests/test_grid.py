@@ -14,6 +14,7 @@ from crop_marl.grid import (
     LayoutError,
     extra_starts,
     free_cells,
+    goal_distances,
     load_layout,
     optimal_return,
     parse_layout,
@@ -101,6 +102,22 @@ def test_shortest_path_avoids_holes_and_reports_unreachable():
     assert shortest_path(layout.grid, (1, 5)) == 0
 
 
+@pytest.mark.parametrize("seed", range(20))
+def test_one_search_from_the_goals_equals_a_search_from_every_cell(seed):
+    rng = np.random.default_rng(seed)
+    shape = tuple(rng.integers(3, 14, size=2))
+    # walls, fields, holes and a few goals anywhere (borders included: no layout rules here)
+    kinds = [grid.WALL, grid.FIELD, grid.HOLE, grid.GOAL]
+    codes = rng.choice(kinds, p=[0.2, 0.6, 0.15, 0.05], size=shape).astype(np.int8)
+    dist = goal_distances(codes)
+    assert dist.shape == codes.shape
+    for r, c in np.argwhere(codes == grid.FIELD):
+        expected = shortest_path(codes, (int(r), int(c)))
+        assert dist[r, c] == (-1 if expected is None else expected), (r, c)
+    assert (dist[codes == grid.GOAL] == 0).all()
+    assert (dist[(codes == grid.WALL) | (codes == grid.HOLE)] == -1).all()
+
+
 def test_free_cells_are_field_cells_in_reading_order():
     layout = parse_layout("#####\n#A G#\n# #H#\n#####")
     np.testing.assert_array_equal(free_cells(layout.grid), [[1, 1], [1, 2], [2, 1]])
@@ -117,6 +134,18 @@ def test_extra_starts_fill_column_one_then_the_next():
     assert len(extra_starts(layout, 28)) == 28
     with pytest.raises(ValueError, match=r"n_agents=29.*at most 28"):
         extra_starts(layout, 29)
+
+
+def test_a_binary_or_huge_layout_file_is_an_error_naming_the_file(tmp_path):
+    binary = tmp_path / "map.txt"
+    binary.write_bytes(b"#####\n#A\xffG#\n#####\n")
+    expected = rf"{re.escape(str(binary))}: not a text layout: byte 0xff at offset 8 is not UTF-8"
+    with pytest.raises(LayoutError, match=expected):
+        load_layout(binary)
+    huge = tmp_path / "huge.txt"
+    huge.write_bytes(b"#" * (grid.MAX_LAYOUT_BYTES + 1))
+    with pytest.raises(LayoutError, match=rf"{re.escape(str(huge))}: .* is no layout"):
+        load_layout(huge)
 
 
 @pytest.mark.parametrize("n", [2, 4])
