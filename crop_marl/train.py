@@ -23,7 +23,7 @@ import platform
 import time
 import types
 import typing
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -337,8 +337,6 @@ def _accepts(annotation: Any, value: Any) -> bool | None:
         return isinstance(value, dict)
     if annotation is list or origin is list:
         return isinstance(value, list)
-    from collections.abc import Callable
-
     if origin is Callable or origin is type or annotation is type:
         return False
     return None
