@@ -328,7 +328,11 @@ def test_out_that_is_a_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     assert code == 2 and f"{a_file} is a file, not a folder" in one_line(err)
     code, _, err = run(["train", "--out", str(a_file), *TINY_ARGS], capsys)
     line = one_line(err)
-    assert code == 2 and f"{a_file}: " in line and ("EEXIST" in line or "ENOTDIR" in line)
+    expected = f"{a_file}: File exists [EEXIST: a file is where a folder should be]"
+    assert code == 2 and line.endswith(expected)
+    code, _, err = run(["train", "--out", str(a_file / "sub"), *TINY_ARGS], capsys)
+    line = one_line(err)
+    assert code == 2 and f"{a_file / 'sub'}: Not a directory [ENOTDIR: a part of" in line
     spec = tmp_path / "s.toml"
     spec.write_text(SPEC)
     code, _, err = run(["sweep", str(spec), "--out", str(a_file)], capsys)
