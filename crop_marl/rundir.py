@@ -422,7 +422,9 @@ class RunDir:
                 (nothing is deleted then).
             OSError: the folder cannot be made or cleared.
         """
-        if self.path.is_symlink() or (self.path.exists() and not self.path.is_dir()):
+        if self.path.is_symlink():  # what it points at is not ours to clear
+            raise RunDirError(f"{self.path} is a link; choose another --out for the run")
+        if self.path.exists() and not self.path.is_dir():
             raise RunDirError(
                 f"{self.path} is a file, not a folder; choose another --out for the run"
             )

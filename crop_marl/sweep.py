@@ -391,6 +391,8 @@ def _ray_train(config: RunConfig) -> dict[str, Any]:
 
 def _discard(folder: Path) -> None:
     """Remove a run folder that holds only run files (RunDir's rule); refuse anything else."""
+    if folder.is_symlink() or not folder.is_dir():
+        raise RunDirError(f"refusing to replace {folder}: it is not a folder crop-marl made")
     run = RunDir(folder)
     foreign = run.foreign_entries()
     if foreign:

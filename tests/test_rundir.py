@@ -94,10 +94,16 @@ def test_clear_removes_only_run_files_and_prepare_refuses_when_others_are_there(
     assert run.path.is_dir() and not any(run.path.iterdir())
 
 
-def test_prepare_a_path_that_is_a_file(tmp_path: Path) -> None:
+def test_prepare_a_path_that_is_a_file_or_a_link(tmp_path: Path) -> None:
     (tmp_path / "f").write_text("x")
     with pytest.raises(RunDirError, match=r"f is a file, not a folder"):
         RunDir(tmp_path / "f").prepare()
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "elsewhere" / "model.zip").write_text("someone's")
+    (tmp_path / "link").symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(RunDirError, match=r"link is a link"):
+        RunDir(tmp_path / "link").prepare()
+    assert (tmp_path / "elsewhere" / "model.zip").read_text() == "someone's"
 
 
 def test_reads_name_the_file_and_what_is_wrong(tmp_path: Path) -> None:
