@@ -79,6 +79,11 @@ class RunBusy(RunDirError):
     """Another process holds the run's lock (a sweep worker or ``crop-marl train``)."""
 
 
+class NotARunFolder(RunDirError):
+    """The path is a file, a link, or a folder holding what a run does not write: crop-marl
+    neither clears it nor writes into it."""
+
+
 # -- names, paths and errors --------------------------------------------------------------------
 
 
@@ -418,14 +423,14 @@ class RunDir:
         The caller holds the run's lock.
 
         Raises:
-            RunDirError: the path is a file, or the folder holds anything a run does not write
-                (nothing is deleted then).
+            NotARunFolder: the path is a file or a link, or the folder holds anything a run does
+                not write (nothing is deleted then).
             OSError: the folder cannot be made or cleared.
         """
         if self.path.is_symlink():  # what it points at is not ours to clear
-            raise RunDirError(f"{self.path} is a link; choose another --out for the run")
+            raise NotARunFolder(f"{self.path} is a link; choose another --out for the run")
         if self.path.exists() and not self.path.is_dir():
-            raise RunDirError(
+            raise NotARunFolder(
                 f"{self.path} is a file, not a folder; choose another --out for the run"
             )
         if self.path.is_dir():
@@ -434,7 +439,7 @@ class RunDir:
                 listed = ", ".join(foreign[:5])
                 if len(foreign) > 5:
                     listed += f" and {len(foreign) - 5} more"
-                raise RunDirError(
+                raise NotARunFolder(
                     f"refusing to replace {self.path}: it holds {listed}, which crop-marl did "
                     "not write; move them away or choose another --out"
                 )
@@ -674,6 +679,7 @@ __all__ = [
     "RunDir",
     "RunDirError",
     "RunBusy",
+    "NotARunFolder",
     "RunLock",
     "check_name",
     "check_path",

@@ -58,6 +58,7 @@ from typing import TYPE_CHECKING, Any
 
 from .argtypes import positive_float, positive_int
 from .rundir import (
+    NotARunFolder,
     RunDir,
     RunDirError,
     RunLock,
@@ -211,7 +212,10 @@ def _local_worker(config: RunConfig, run_dir: str, report: Any) -> None:
             code = 0
     except Exception as err:
         line = failure_line(err)
-        unwritten = record_error(Path(run_dir), f"{traceback.format_exc()}\n{line}\n")
+        if isinstance(err, NotARunFolder):  # not ours: write nothing into it either
+            unwritten: str | None = f"{ERROR_FILE} not written into a folder that is not a run's"
+        else:
+            unwritten = record_error(Path(run_dir), f"{traceback.format_exc()}\n{line}\n")
         with contextlib.suppress(OSError, ValueError):
             report.send({"line": line, "note": unwritten, "stops_sweep": fills_the_disk(err)})
     finally:
@@ -392,11 +396,11 @@ def _ray_train(config: RunConfig) -> dict[str, Any]:
 def _discard(folder: Path) -> None:
     """Remove a run folder that holds only run files (RunDir's rule); refuse anything else."""
     if folder.is_symlink() or not folder.is_dir():
-        raise RunDirError(f"refusing to replace {folder}: it is not a folder crop-marl made")
+        raise NotARunFolder(f"refusing to replace {folder}: it is not a folder crop-marl made")
     run = RunDir(folder)
     foreign = run.foreign_entries()
     if foreign:
-        raise RunDirError(
+        raise NotARunFolder(
             f"refusing to replace {folder}: it holds {', '.join(foreign[:5])}, which crop-marl "
             "did not write; move them away"
         )
@@ -516,7 +520,7 @@ def _ray_outcome(ray: Any, ref: Any, run: PlannedRun, out: Path, seconds: float)
         install(result["archive"], run_dir, result["error"])
     except (OSError, RunDirError) as err:
         line = fs_error_line(err) if isinstance(err, OSError) else str(err)
-        unwritten = record_error(run_dir, line)
+        unwritten = None if isinstance(err, NotARunFolder) else record_error(run_dir, line)
         message = line + (f" ({unwritten})" if unwritten else "")
         return Outcome(run, "failed", seconds, message, stops_sweep=fills_the_disk(err))
     if result["error"] is not None:

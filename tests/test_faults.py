@@ -426,6 +426,31 @@ def test_a_sweep_worker_that_cannot_write_error_txt_still_reports(
     assert "error.txt not written" in sent[0]["note"]
 
 
+def test_a_sweep_worker_writes_nothing_into_a_folder_that_is_not_a_runs(tmp_path: Path) -> None:
+    import signal
+
+    import crop_marl.sweep as sweep
+
+    run_dir = tmp_path / "HoleyGrid" / "HoleyGrid__full-ppo__s0"
+    run_dir.mkdir(parents=True)
+    (run_dir / "thesis.tex").write_text("years of work")
+    sent = []
+
+    class Pipe:
+        def send(self, value):
+            sent.append(value)
+
+    previous = signal.getsignal(signal.SIGINT)
+    try:
+        with pytest.raises(SystemExit) as exit_:
+            sweep._local_worker(RunConfig(**TINY), str(run_dir), Pipe())
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert exit_.value.code == sweep.EXIT_FAILED
+    assert "refusing to replace" in sent[0]["line"] and not sent[0]["stops_sweep"]
+    assert [p.name for p in run_dir.iterdir()] == ["thesis.tex"]
+
+
 def test_a_run_whose_folder_is_a_file_fails_alone_and_the_sweep_goes_on(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
