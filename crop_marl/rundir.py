@@ -61,6 +61,8 @@ MAX_JSON_BYTES = 16 << 20
 """Largest config.json / summary.json read (they are a few KB)."""
 POLICY_ENTRY = "policy.pth"
 """The entry of SB3's model.zip that holds the policy's state dict (``torch.save``)."""
+OPTIMIZER_ENTRY = "policy.optimizer.pth"
+"""... and the one with its optimizer's state dict."""
 
 TRUST_PICKLE_HELP = (
     "load models with SB3's own loader, which unpickles model.zip and so RUNS ANY CODE a crafted "
@@ -574,10 +576,16 @@ class RunDir:
         """The config and final model of a finished run, without unpickling anything.
 
         The model is the SB3 algorithm (PPO or A2C) rebuilt from config.json — the observation
-        and action spaces from the run's env, the networks from its hyperparameters — with the
-        policy's weights read from model.zip's ``policy.pth`` by ``torch.load(weights_only=True)``
-        (tensors only, no code). It acts like the saved one (tested); it holds no optimizer
-        state and no env, and ``num_timesteps`` comes from summary.json.
+        and action spaces from the run's env, the networks and schedules from its
+        hyperparameters — into which model.zip's saved state is read without running code:
+
+        - ``policy.pth`` (the policy's weights) and ``policy.optimizer.pth`` (the optimizer's
+          state) with ``torch.load(weights_only=True)``: tensors, numbers and lists only;
+        - of ``data`` (JSON), only the plain numbers and flags of attributes the rebuilt model
+          has, with the same type (``num_timesteps``, ``ent_coef`` as a schedule left it, ...);
+          its pickled entries (``:serialized:``, what SB3 unpickles) are never decoded.
+
+        It acts like the saved model (tested); it has no env.
 
         Args:
             trust_pickle: load model.zip with SB3's own loader instead, which unpickles its
@@ -607,56 +615,87 @@ class RunDir:
         except ValueError as err:
             raise RunDirError(f"{self.config_file}: {err}") from None
         policy = model.policy
-        expected = sum(t.numel() * t.element_size() for t in policy.state_dict().values())
-        state = self._policy_state(limit=2 * expected + (1 << 20))
-        try:
-            policy.load_state_dict(state)
-        except RuntimeError as err:
-            raise RunDirError(
-                f"{self.model_file}: its {POLICY_ENTRY} does not fit the policy config.json "
-                f"describes ({_brief(err)})"
-            ) from None
-        policy.set_training_mode(False)
-        try:
-            model.num_timesteps = int(self.read_summary().get("steps", 0))
-        except (OSError, ValueError, TypeError):
-            model.num_timesteps = 0  # the weights are what matters; the count is a label
-        return config, model
-
-    def _policy_state(self, limit: int) -> dict[str, Any]:
-        """model.zip's policy state dict: at most ``limit`` bytes read, tensors only."""
-        import torch
-
+        size = sum(t.numel() * t.element_size() for t in policy.state_dict().values())
+        limit = 4 * size + (1 << 20)  # Adam keeps two tensors a parameter; the rest is framing
         try:
             with zipfile.ZipFile(self.model_file) as archive:
-                if POLICY_ENTRY not in archive.namelist():
+                names = set(archive.namelist())
+                if POLICY_ENTRY not in names:
                     raise RunDirError(
                         f"{self.model_file}: holds no {POLICY_ENTRY} (entries: "
-                        f"{', '.join(archive.namelist()[:8]) or 'none'}); not a model SB3 saved"
+                        f"{', '.join(sorted(names)[:8]) or 'none'}); not a model SB3 saved"
                     )
-                with archive.open(POLICY_ENTRY) as f:
-                    data = f.read(limit + 1)
+                weights = self._tensors(archive, POLICY_ENTRY, limit)
+                optimizer = (
+                    self._tensors(archive, OPTIMIZER_ENTRY, limit)
+                    if OPTIMIZER_ENTRY in names
+                    else None
+                )
+                data = self._entry(archive, "data", MAX_JSON_BYTES) if "data" in names else b""
         except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError) as err:
             raise RunDirError(f"{self.model_file}: not a zip archive SB3 wrote ({err})") from None
+        try:
+            policy.load_state_dict(weights)
+            if optimizer is not None:
+                policy.optimizer.load_state_dict(optimizer)
+        except (RuntimeError, ValueError, KeyError) as err:
+            raise RunDirError(
+                f"{self.model_file}: its saved state does not fit the policy config.json "
+                f"describes ({_brief(err)})"
+            ) from None
+        _restore_scalars(model, data)
+        policy.set_training_mode(False)
+        return config, model
+
+    def _entry(self, archive: zipfile.ZipFile, name: str, limit: int) -> bytes:
+        """One entry of model.zip, at most ``limit`` bytes read (whatever its header claims)."""
+        with archive.open(name) as f:
+            data = f.read(limit + 1)
         if len(data) > limit:
             raise RunDirError(
-                f"{self.model_file}: its {POLICY_ENTRY} is over {limit:,} bytes, far more than "
-                "the policy config.json describes"
+                f"{self.model_file}: its {name} is over {limit:,} bytes, far more than the policy "
+                "config.json describes"
             )
+        return data
+
+    def _tensors(self, archive: zipfile.ZipFile, name: str, limit: int) -> dict[str, Any]:
+        """A ``torch.save``d state dict from model.zip, read with ``weights_only=True``."""
+        import torch
+
+        data = self._entry(archive, name, limit)
         try:
             with warnings.catch_warnings():  # torch's notes on odd pickles: we refuse them anyway
                 warnings.simplefilter("ignore", UserWarning)
                 state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
         except Exception as err:  # any parse failure of untrusted bytes: named, never run
             raise RunDirError(
-                f"{self.model_file}: its {POLICY_ENTRY} is not a plain tensor state dict "
-                f"({_brief(err)})"
+                f"{self.model_file}: its {name} is not a plain tensor state dict ({_brief(err)})"
             ) from None
-        if not isinstance(state, dict) or not all(
-            isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()
-        ):
-            raise RunDirError(f"{self.model_file}: its {POLICY_ENTRY} is not a tensor state dict")
+        if not isinstance(state, dict) or not all(isinstance(k, (str, int)) for k in state):
+            raise RunDirError(f"{self.model_file}: its {name} is not a state dict")
         return state
+
+
+def _restore_scalars(model: Any, data: bytes) -> None:
+    """Set the model's plain attributes (numbers, flags) to their saved values from model.zip's
+    ``data`` JSON — what SB3's load does for them — skipping anything else: pickled entries stay
+    undecoded, and only attributes the model has, of the same type, are set."""
+    try:
+        saved = json.loads(data.decode("utf-8")) if data else {}
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        return  # the weights are what matters; counters are labels
+    if not isinstance(saved, dict):
+        return
+    for key, value in saved.items():
+        current = model.__dict__.get(key)
+        if isinstance(current, bool) or isinstance(value, bool):
+            same = isinstance(current, bool) and isinstance(value, bool)
+        elif isinstance(current, int):
+            same = isinstance(value, int)
+        else:
+            same = isinstance(current, float) and finite(value)
+        if same:
+            model.__dict__[key] = type(current)(value)
 
 
 def _brief(err: BaseException) -> str:

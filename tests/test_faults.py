@@ -292,6 +292,14 @@ def test_a_run_saved_by_the_current_train_loads_without_unpickling_and_acts_the_
         model.policy.state_dict().items(), reference.policy.state_dict().items(), strict=True
     ):
         assert k == k2 and torch.equal(a, b)
+    ours, theirs = model.policy.optimizer.state_dict(), reference.policy.optimizer.state_dict()
+    assert ours["param_groups"] == theirs["param_groups"]
+    for i, state in theirs["state"].items():
+        assert all(torch.equal(v, ours["state"][i][k]) for k, v in state.items())
+    assert (model.num_timesteps, model._n_updates) == (
+        reference.num_timesteps,
+        reference._n_updates,
+    )
 
 
 def test_trust_pickle_names_the_risk_in_help_and_readme(
