@@ -25,8 +25,8 @@ import numpy as np
 import pytest
 
 from crop_marl.cli import main
-from crop_marl.report import build_report
-from crop_marl.train import RunConfig, load_run, train
+from crop_marl.experiments.report import build_report
+from crop_marl.rl.train import RunConfig, load_run, train
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_ARGS = [
@@ -171,7 +171,7 @@ def test_exact_out_on_an_empty_folder_or_a_previous_run_trains(tmp_path: Path) -
 def test_train_honours_the_lock_a_sweep_worker_holds(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from crop_marl.sweep import RunLock
+    from crop_marl.experiments.sweep import RunLock
 
     run_dir = tmp_path / "HoleyGrid" / "HoleyGrid__full-ppo__s0"
     run_dir.mkdir(parents=True)
@@ -189,7 +189,7 @@ def test_train_honours_the_lock_a_sweep_worker_holds(
 
 
 def test_a_sweep_never_replaces_a_folder_with_files_it_did_not_write(tmp_path: Path) -> None:
-    from crop_marl.sweep import _pack, install
+    from crop_marl.experiments.sweep import _pack, install
 
     src = tmp_path / "src"
     src.mkdir()
@@ -409,8 +409,8 @@ def test_a_sweep_worker_that_cannot_write_error_txt_still_reports(
 ) -> None:
     import signal
 
-    import crop_marl.sweep as sweep
-    import crop_marl.train as train_module
+    import crop_marl.experiments.sweep as sweep
+    import crop_marl.rl.train as train_module
 
     def full(*args, **kwargs):
         raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "r" / "x"))
@@ -437,7 +437,7 @@ def test_a_sweep_worker_that_cannot_write_error_txt_still_reports(
 def test_a_sweep_worker_writes_nothing_into_a_folder_that_is_not_a_runs(tmp_path: Path) -> None:
     import signal
 
-    import crop_marl.sweep as sweep
+    import crop_marl.experiments.sweep as sweep
 
     run_dir = tmp_path / "HoleyGrid" / "HoleyGrid__full-ppo__s0"
     run_dir.mkdir(parents=True)
@@ -528,7 +528,7 @@ def test_out_with_a_nul_byte_or_a_too_long_name(
 def test_a_sweep_whose_out_cannot_be_written_exits_2_in_one_line(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import crop_marl.sweep as sweep
+    import crop_marl.experiments.sweep as sweep
 
     out = tmp_path / "out"
 
@@ -591,7 +591,7 @@ def test_eval_env_given_as_a_layout_file_works_end_to_end(
 def test_hyperparameter_types_are_checked_before_training(
     toml: str, hyperparams: dict, message: str, tmp_path: Path
 ) -> None:
-    from crop_marl.sweep_spec import SpecError, load_spec
+    from crop_marl.experiments.sweep_spec import SpecError, load_spec
 
     with pytest.raises(ValueError, match=message):
         RunConfig(hyperparams=hyperparams).validate()
@@ -641,8 +641,8 @@ def test_a_binary_layout_file_is_named(tmp_path: Path, capsys: pytest.CaptureFix
 
 
 def test_a_101x101_layout_is_ready_in_well_under_a_second(tmp_path: Path) -> None:
-    from crop_marl.generate import dfs_maze
-    from crop_marl.parallel_env import GridParallelEnv
+    from crop_marl.env.generate import dfs_maze
+    from crop_marl.env.parallel_env import GridParallelEnv
 
     maze = dfs_maze(101, np.random.default_rng(0))
     layout = tmp_path / "maze101.txt"
@@ -750,7 +750,7 @@ def test_every_file_and_folder_is_on_disk_before_done(
 def test_a_failed_write_leaves_no_temporary_file(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from crop_marl.rundir import write_atomic
+    from crop_marl.rl.rundir import write_atomic
 
     real_replace = os.replace
 
@@ -766,8 +766,8 @@ def test_a_failed_write_leaves_no_temporary_file(
 
 @pytest.mark.skipif(os.name != "posix", reason="flock")
 def test_ray_task_temp_folders_left_by_killed_tasks_are_removed(tmp_path: Path) -> None:
-    from crop_marl.rundir import RunLock
-    from crop_marl.sweep import TEMP_PREFIX, _remove_stale_temp
+    from crop_marl.experiments.sweep import TEMP_PREFIX, _remove_stale_temp
+    from crop_marl.rl.rundir import RunLock
 
     dead, live, other = (
         tmp_path / f"{TEMP_PREFIX}dead",
@@ -795,7 +795,7 @@ def test_ray_cleanup_is_documented() -> None:
 
 
 def test_fs_error_line_names_the_path_and_the_errno() -> None:
-    from crop_marl.rundir import fs_error_line
+    from crop_marl.rl.rundir import fs_error_line
 
     cases = {
         errno.ENOSPC: "No space left on device [ENOSPC: the disk is full]",

@@ -1,4 +1,4 @@
-"""crop_marl.report and crop_marl.results: reading run directories, statistics, the report.
+"""crop_marl.experiments.report and .results: reading run directories, statistics, the report.
 
 The report tests train four tiny runs (Full and Radius PPO, two seeds, 2k steps) once per module
 and then work only from their directories.
@@ -15,9 +15,11 @@ import numpy as np
 import pytest
 
 from crop_marl.cli import main
-from crop_marl.report import build_report
-from crop_marl.results import (
+from crop_marl.experiments.reference import PANEL_FILES, authors_curves, compare_final
+from crop_marl.experiments.report import build_report
+from crop_marl.experiments.results import (
     RunData,
+    clopper_pearson,
     held_curves,
     load_run,
     load_runs,
@@ -27,7 +29,7 @@ from crop_marl.results import (
     step_grid,
     t_critical,
 )
-from crop_marl.train import RunConfig, train
+from crop_marl.rl.train import RunConfig, train
 
 TINY = dict(
     env="HoleyGrid",
@@ -229,8 +231,8 @@ def test_rliable_statistics_when_it_is_installed(sweep_dir, monkeypatch):
     import sys
     import types
 
-    from crop_marl.report import rliable_section
-    from crop_marl.results import group
+    from crop_marl.experiments.report import rliable_section
+    from crop_marl.experiments.results import group
 
     calls = []
 
@@ -282,8 +284,6 @@ def test_report_without_claims_and_with_evaluations_a_policy_cannot_make(tmp_pat
 
 
 def test_clopper_pearson_known_values_and_errors():
-    from crop_marl.results import clopper_pearson
-
     assert clopper_pearson(4, 8) == pytest.approx((0.15701, 0.84299), abs=1e-5)
     assert clopper_pearson(0, 8) == pytest.approx((0.0, 0.36942), abs=1e-5)
     assert clopper_pearson(8, 8) == pytest.approx((0.63058, 1.0), abs=1e-5)
@@ -295,8 +295,6 @@ def test_clopper_pearson_known_values_and_errors():
 
 
 def test_authors_curves_cover_their_five_panels_with_our_method_names():
-    from crop_marl.reference import PANEL_FILES, authors_curves
-
     assert len(PANEL_FILES) == 5
     mazes7 = authors_curves("Mazes7", "validation")
     assert sorted(mazes7) == sorted(
@@ -312,8 +310,6 @@ def test_authors_curves_cover_their_five_panels_with_our_method_names():
 
 
 def test_compare_final_says_whether_the_authors_value_is_inside_our_interval():
-    from crop_marl.reference import compare_final
-
     # the authors' Mazes7 finals: FO-PPO 38.19, Radius 34.21
     found = compare_final(
         "Mazes7", "validation", {"full-ppo": [37.0, 39.0, 38.0], "radius-ppo": [20.0, 22.0]}
@@ -324,6 +320,9 @@ def test_compare_final_says_whether_the_authors_value_is_inside_our_interval():
     assert not by["radius-ppo"].inside
     one_seed = compare_final("Mazes7", "validation", {"full-ppo": [38.19]})
     assert not one_seed[0].inside  # no interval from one seed
+    # a zero-width interval still holds the authors' value within the ±0.5 of reading their plot
+    assert compare_final("Mazes7", "validation", {"full-ppo": [38.6, 38.6]})[0].inside
+    assert not compare_final("Mazes7", "validation", {"full-ppo": [38.8, 38.8]})[0].inside
 
 
 def test_report_compares_with_the_authors_and_another_protocol(sweep_dir, tmp_path):
@@ -351,8 +350,8 @@ def test_report_compares_with_the_authors_and_another_protocol(sweep_dir, tmp_pa
 
 def test_real_rliable_draws_iqm_and_probability_of_improvement(sweep_dir, tmp_path):
     pytest.importorskip("rliable")
-    from crop_marl.report import rliable_section
-    from crop_marl.results import group
+    from crop_marl.experiments.report import rliable_section
+    from crop_marl.experiments.results import group
 
     runs, _ = load_runs(sweep_dir)
     lines = rliable_section(group(runs), tmp_path)
@@ -360,3 +359,22 @@ def test_real_rliable_draws_iqm_and_probability_of_improvement(sweep_dir, tmp_pa
     assert any(line.strip().startswith("- P(X > full-ppo): radius-ppo 0.") for line in lines)
     for name in ("iqm_HoleyGrid.png", "improvement_HoleyGrid_validation.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+
+
+def test_arms_put_every_experiment_side_by_side(sweep_dir, tmp_path):
+    root = tmp_path / "runs"
+    shutil.copytree(sweep_dir / "HoleyGrid", root / "stop40")
+    shutil.copytree(sweep_dir / "HoleyGrid", root / "fixed")
+    out = tmp_path / "report"
+    assert (
+        main(["report", str(root), "--out", str(out), "--no-heatmaps", "--no-claims", "--arms"])
+        == 0
+    )
+    md = (out / "report.md").read_text()
+    assert "## The experiments side by side" in md
+    assert "| Method | fixed | stop40 |" in md  # no spec.json: alphabetical
+    assert "**HoleyGridShift**" in md
+    row = next(
+        line for line in md.splitlines() if line.startswith("| Radius CROP | ") and "(2)" in line
+    )
+    assert row.count("goal ") == 2 and row.count("(2)") == 2

@@ -1,4 +1,4 @@
-"""crop_marl.rundir: names, what a run folder may hold, clearing, reads that name the file."""
+"""crop_marl.rl.rundir: names, what a run folder may hold, clearing, reads that name the file."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from crop_marl.rundir import (
+from crop_marl.rl.rundir import (
     MAX_NAME,
     RunDir,
     RunDirError,

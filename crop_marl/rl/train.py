@@ -1,6 +1,6 @@
 """One training run with the paper's protocol: config → vector env → PPO/A2C → run directory.
 
-The run directory's files and every read and write of them are :mod:`crop_marl.rundir`'s
+The run directory's files and every read and write of them are :mod:`crop_marl.rl.rundir`'s
 (config.json, metrics.csv, tb/, model.zip, summary.json, and ``done`` written last). A config is
 checked whole before anything is written (:meth:`RunConfig.validate`): field types and bounds,
 hyperparameter types against the algorithm's signature and a trial construction of the model,
@@ -32,13 +32,13 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
+from ..env.augment import Rad
+from ..env.crop import Composed, ObservationType, make_observation
+from ..env.engine import STEP_LIMITS
+from ..env.parallel_env import GridParallelEnv
+from ..env.registry import get_spec
 from . import schedules
-from .augment import Rad
-from .crop import Composed, ObservationType, make_observation
-from .engine import STEP_LIMITS
 from .evaluate import EvalResult, run_episodes, sb3_policy
-from .parallel_env import GridParallelEnv
-from .registry import get_spec
 from .rundir import RunBusy, RunDir, check_name, finite, named_errors
 from .rundir import is_finished as is_finished  # re-exported: the run-dir API lives in rundir
 from .rundir import write_atomic as write_atomic
@@ -137,7 +137,7 @@ class RunConfig:
             may be schedules (:mod:`crop_marl.schedules`).
         threads: torch threads (1 is fastest for these small networks).
         vec: vector-env backend, ``"supersuit"`` (the reference stack) or ``"native"`` (same
-            results, faster); see :func:`crop_marl.vec.make_vec_env`.
+            results, faster); see :func:`crop_marl.rl.vec.make_vec_env`.
         fast_torch: the same algorithm, about 25% faster (PPO): torch's fused Adam kernel and no
             argument checks in ``torch.distributions``; see :func:`use_fused_adam` and
             :func:`distribution_checks`.
@@ -463,7 +463,7 @@ def build_model(config: RunConfig, observation_space: Any = None, action_space: 
 
     The spaces default to those of the run's training env. Used to check hyperparameters (SB3
     rejects some only when it builds the networks) and to rebuild a saved policy
-    (:meth:`crop_marl.rundir.RunDir.load_model`). Its rollout buffer is for one env slot.
+    (:meth:`crop_marl.rl.rundir.RunDir.load_model`). Its rollout buffer is for one env slot.
 
     Raises:
         ValueError: the algorithm rejects the hyperparameters (its message quoted).
@@ -748,7 +748,7 @@ def train(
 
     A finished ``run_dir`` (with ``done``) is left alone and its summary returned, unless
     ``force``; an unfinished one is cleared of its run files and run from scratch. A folder that
-    holds anything else is never touched (:meth:`crop_marl.rundir.RunDir.prepare`).
+    holds anything else is never touched (:meth:`crop_marl.rl.rundir.RunDir.prepare`).
 
     Args:
         lock: hold the run's lock (``.<name>.lock`` beside it, as sweeps do) while training;
@@ -853,7 +853,7 @@ def _train_into(config: RunConfig, run: RunDir, progress_bar: bool) -> dict[str,
 
 def load_run(run_dir: str | Path, trust_pickle: bool = False) -> tuple[RunConfig, Any]:
     """The config and final model of a finished run, loaded without unpickling
-    (:meth:`crop_marl.rundir.RunDir.load_model`; ``trust_pickle`` uses SB3's loader instead).
+    (:meth:`crop_marl.rl.rundir.RunDir.load_model`; ``trust_pickle`` uses SB3's loader instead).
 
     Raises:
         FileNotFoundError: not a finished run directory.

@@ -1,10 +1,11 @@
 """Sweeps: every (experiment, method, seed) of a spec, in parallel, resumable at any moment.
 
-``crop-marl sweep SPEC --out DIR`` runs each run of the spec (:mod:`crop_marl.sweep_spec`) that is
-not finished yet into ``DIR/<experiment>/<run_name>``:
+``crop-marl sweep SPEC --out DIR`` runs each run of the spec
+(:mod:`crop_marl.experiments.sweep_spec`) that is not finished yet into
+``DIR/<experiment>/<run_name>``:
 
 - A run directory with ``done`` is never redone; one without is cleared and run from scratch
-  (:func:`crop_marl.train.train` does both), so a sweep can be stopped at any moment — Ctrl-C,
+  (:func:`crop_marl.rl.train.train` does both), so a sweep can be stopped at any moment — Ctrl-C,
   SIGKILL, a lost machine — and the same command resumes it.
 - Local backend (default): one worker process per run, at most ``--workers`` at a time (default:
   one per core), each with one torch thread. Workers come from a ``forkserver`` that has imported
@@ -56,8 +57,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .argtypes import positive_float, positive_int
-from .rundir import (
+from ..argtypes import positive_float, positive_int
+from ..rl.rundir import (
     NotARunFolder,
     RunDir,
     RunDirError,
@@ -72,8 +73,8 @@ from .rundir import (
 )
 
 if TYPE_CHECKING:  # the CLI imports this module for every command: keep torch out of it
+    from ..rl.train import RunConfig
     from .sweep_spec import PlannedRun, SweepSpec
-    from .train import RunConfig
 
 BACKENDS = ("local", "ray")
 ERROR_FILE = RunDir.ERROR
@@ -206,7 +207,7 @@ def _local_worker(config: RunConfig, run_dir: str, report: Any) -> None:
         if not lock.acquire():
             code = EXIT_BUSY
         else:
-            from .train import train
+            from ..rl.train import train
 
             train(config, run_dir, lock=False)  # we hold the lock, also while writing error.txt
             code = 0
@@ -230,7 +231,9 @@ def _context(start: bool = False) -> Any:
         ctx = multiprocessing.get_context("forkserver")
         # imported once in the server; every worker forked from it starts without the ~4 s import
         # torch._dynamo is imported by the first Adam step (~1.3 s a run) unless preloaded here
-        ctx.set_forkserver_preload(["crop_marl.sweep", "crop_marl.train", "torch._dynamo"])
+        ctx.set_forkserver_preload(
+            ["crop_marl.experiments.sweep", "crop_marl.rl.train", "torch._dynamo"]
+        )
         if start:
             from multiprocessing import forkserver
 
@@ -372,7 +375,7 @@ def _ray_train(config: RunConfig) -> dict[str, Any]:
     The folder holds a lock while the task lives, so a later task can tell a folder left by a
     killed one (removed) from a running one's.
     """
-    from .train import train
+    from ..rl.train import train
 
     root = Path(tempfile.gettempdir())
     _remove_stale_temp(root)

@@ -10,12 +10,12 @@
 - ``heatmaps_<experiment>.png`` — the greedy action in every free cell of the experiment's first
   evaluating env, Full Observation vs Radius, first finished seed of each (the paper's Figure 4);
   ``--heatmap RUN_DIR ...`` draws the given runs instead, on their training and evaluating envs.
-- ``report.md`` — the claims C1-C8 (:mod:`crop_marl.claims`), a table per experiment, the methods'
-  observation parameters, and IQM statistics when ``rliable`` is installed.
+- ``report.md`` — the claims C1-C8 (:mod:`crop_marl.experiments.claims`), a table per experiment,
+  the methods' observation parameters, and IQM statistics when ``rliable`` is installed.
 
 A run that cannot be read (a corrupt config.json, metrics.csv or model.zip) is left out and named
 with the reason in the report's notes; the report goes on with the others. Models for heatmaps
-are loaded without unpickling (:meth:`crop_marl.rundir.RunDir.load_model`); ``--trust-pickle``
+are loaded without unpickling (:meth:`crop_marl.rl.rundir.RunDir.load_model`); ``--trust-pickle``
 uses SB3's loader, which runs any code a crafted model.zip holds.
 """
 
@@ -98,7 +98,7 @@ def eval_labels(methods: dict[str, list[RunData]]) -> list[str]:
 
 def env_threshold(name: str) -> float:
     """The registry's solved bar for an eval label (``Maze7``, ``HoleyGrid@4a``); NaN if unknown."""
-    from .registry import get_spec
+    from ..env.registry import get_spec
 
     try:
         return get_spec(name.split("@")[0]).threshold
@@ -213,11 +213,11 @@ def heatmap_panels(
     Raises:
         FileNotFoundError, RunDirError: the run's model cannot be loaded (naming the file).
     """
-    from .evaluate import sb3_policy
-    from .heatmap import action_map
-    from .parallel_env import GridParallelEnv
-    from .rundir import RunDir
-    from .train import _check_space
+    from ..env.parallel_env import GridParallelEnv
+    from ..rl.evaluate import sb3_policy
+    from ..rl.heatmap import action_map
+    from ..rl.rundir import RunDir
+    from ..rl.train import _check_space
 
     assert run.run_dir is not None
     config, model = RunDir(run.run_dir).load_model(trust_pickle=trust_pickle)
@@ -248,7 +248,7 @@ UNREADABLE_MODEL = "no heatmap, the run cannot be read: "
 
 
 def _unreadable(err: BaseException) -> str:
-    from .rundir import fs_error_line
+    from ..rl.rundir import fs_error_line
 
     return fs_error_line(err) if isinstance(err, OSError) and err.filename else str(err)
 
@@ -258,7 +258,7 @@ def experiment_heatmaps(
 ) -> tuple[Path | None, list[str]]:
     """Full vs Radius (first finished seed of each whose model loads) on the experiment's first
     evaluating env; a note names each run left out and why."""
-    from .heatmap import save_action_maps
+    from ..rl.heatmap import save_action_maps
 
     panels, notes = [], []
     for m in HEATMAP_METHODS:
@@ -359,7 +359,8 @@ def success_table(methods: dict[str, list[RunData]]) -> list[str]:
                 continue
             k, n = sum(v >= 0.5 for v in values), len(values)
             low, high = clopper_pearson(k, n)
-            cells.append(f"{k}/{n} [{low:.2f}, {high:.2f}]")
+            all8 = f"{(k / n) ** 8:.2f} [{low**8:.2f}, {high**8:.2f}]"
+            cells.append(f"{k}/{n} [{low:.2f}, {high:.2f}]; 8/8: {all8}")
         rows.append(f"| {label(m)} | " + " | ".join(cells) + " |")
     return rows
 
@@ -367,8 +368,52 @@ def success_table(methods: dict[str, list[RunData]]) -> list[str]:
 SUCCESS_INTRO = (
     "Seeds whose final evaluation reached the goal (holey grids: their one greedy episode; mazes: "
     "at least half of the 100 sampled episodes), with the exact Clopper–Pearson 95% interval of "
-    "the share of seeds that do."
+    "the share of seeds that do; *8/8*: how likely eight seeds all succeed at that share (the "
+    "paper ran eight), with the range the interval allows."
 )
+
+
+def arms_section(grouped: dict[str, dict[str, list[RunData]]], order: list[str]) -> list[str]:
+    """One table per panel that every experiment has (Validation and the shared evaluating envs):
+    each method's final return in each experiment — the arms of an ablation side by side."""
+    experiments = [e for e in order if e in grouped]
+    if len(experiments) < 2:
+        return []
+    shared = [
+        x
+        for x in eval_labels(grouped[experiments[0]])
+        if all(x in eval_labels(grouped[e]) for e in experiments[1:])
+    ]
+    methods = order_methods(sorted({m for e in experiments for m in grouped[e]}))
+    lines = [
+        "## The experiments side by side",
+        "",
+        "Final returns, mean ± 95% t-interval over seeds (seeds in brackets), and the seeds that "
+        "reached the goal at the last evaluation with their exact 95% interval.",
+        "",
+    ]
+    for panel in [VALIDATION, *shared]:
+        title = "Validation (each experiment's training env)" if panel == VALIDATION else panel
+        lines += [f"**{title}**", "", "| Method | " + " | ".join(experiments) + " |"]
+        lines.append("|---|" + "---|" * len(experiments))
+        for m in methods:
+            cells = []
+            for e in experiments:
+                runs = [r for r in grouped[e].get(m, []) if r.has(ret(panel))]
+                if not runs:
+                    cells.append("—")
+                    continue
+                cell = f"{_pm([r.final(ret(panel)) for r in runs])} ({len(runs)})"
+                wins = [r.final(f"{panel}/success") for r in runs if r.has(f"{panel}/success")]
+                wins = [w for w in wins if not math.isnan(w)]
+                if wins:
+                    k = sum(w >= 0.5 for w in wins)
+                    low, high = clopper_pearson(k, len(wins))
+                    cell += f"; goal {k}/{len(wins)} [{low:.2f}, {high:.2f}]"
+                cells.append(cell)
+            lines.append(f"| {label(m)} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
 
 
 def authors_table(
@@ -410,7 +455,7 @@ def authors_summary(comparisons: list[Comparison]) -> list[str]:
         "## Against the authors' published curves",
         "",
         f"**{len(inside)} of {len(comparisons)}** final values of the authors' published curves "
-        "fall inside our 95% t-intervals over seeds"
+        "fall inside our 95% t-intervals over seeds (widened by the ±0.5 of reading their plots)"
         + (
             f" ({sum(c.inside for c in mazes)} of {len(mazes)} on the maze panels)."
             if mazes and len(mazes) != len(comparisons)
@@ -429,9 +474,9 @@ def authors_summary(comparisons: list[Comparison]) -> list[str]:
 
 CLAIMS_INTRO = (
     "Each claim is checked on the finished runs by the rule in *Checked as* (thresholds are "
-    "named constants in `crop_marl/claims.py`). *Final* is the mean over seeds of each run's "
-    "last evaluation (for early-stopped runs, the evaluation at which they stopped); *steps "
-    "to 40* is the median over seeds of the first evaluation with Validation Return ≥ 40, "
+    "named constants in `crop_marl/experiments/claims.py`). *Final* is the mean over seeds of "
+    "each run's last evaluation (for early-stopped runs, the evaluation at which they stopped); "
+    "*steps to 40* is the median over seeds of the first evaluation with Validation Return ≥ 40, "
     "a run that never got there counting as never. A claim is *not run* when its experiment "
     "or one of its methods has no finished run."
 )
@@ -687,13 +732,15 @@ def build_report(
     on_note: Callable[[str], None] | None = None,
     compare: Sequence[str | Path] = (),
     analysis: str | Path | None = None,
+    arms: bool = False,
 ) -> Path:
     """Write the report of the runs under ``root`` into ``out`` (default ``root/report``).
 
     ``claims=False`` leaves out the paper's claims (for experiments that are not the paper's).
     ``compare`` names other sweep folders (e.g. the same sweep under another protocol) whose claim
     verdicts stand beside this one's. ``analysis`` is a Markdown file written by a person (what
-    the numbers mean), included after the claims as it is. Runs that cannot be read, and
+    the numbers mean), included after the claims as it is. ``arms`` adds one table per shared
+    panel with every experiment side by side (an ablation's arms). Runs that cannot be read, and
     ``heatmap_runs`` that are not finished runs, are left out and named in the report's notes
     (and passed to ``on_note``).
 
@@ -703,7 +750,7 @@ def build_report(
     Raises:
         FileNotFoundError: no run directories under ``root``.
     """
-    from . import __version__
+    from .. import __version__
 
     root = Path(root)
     out = Path(out) if out is not None else root / "report"
@@ -741,6 +788,8 @@ def build_report(
         md += [*claims_table(results, others), ""]
     if analysis is not None:
         md += [Path(analysis).read_text(encoding="utf-8").rstrip(), ""]
+    if arms:
+        md += arms_section(grouped, _experiment_order(root, list(grouped)))
     notes: list[str] = []
     for experiment in _experiment_order(root, list(grouped)):
         methods = grouped[experiment]
@@ -776,7 +825,8 @@ def build_report(
             comparisons += found
             md += [
                 "Against the authors' published curves: their final value beside ours; *Inside*: "
-                "theirs lies in our 95% t-interval over seeds.",
+                "theirs lies in our 95% t-interval over seeds, widened by the ±0.5 of reading "
+                "their plots.",
                 "",
                 *rows,
                 "",
@@ -798,7 +848,7 @@ def build_report(
                     "",
                 ]
     if heatmaps and heatmap_runs:
-        from .heatmap import save_action_maps
+        from ..rl.heatmap import save_action_maps
 
         md += ["## Action heatmaps", ""]
         for run_dir in heatmap_runs:
@@ -866,6 +916,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         on_note=lambda line: print(f"crop-marl report: warning: {line}", file=sys.stderr),
         compare=args.compare or (),
         analysis=args.analysis,
+        arms=args.arms,
     )
     console = Console()
     console.print(f"wrote {path}")
@@ -902,7 +953,7 @@ def add_parser(subparsers: Any) -> None:
         action="store_true",
         help="leave out the paper's claims (for experiments that are not the paper's)",
     )
-    from .rundir import TRUST_PICKLE_HELP
+    from ..rl.rundir import TRUST_PICKLE_HELP
 
     p.add_argument("--trust-pickle", action="store_true", help=TRUST_PICKLE_HELP)
     p.add_argument(
@@ -912,6 +963,11 @@ def add_parser(subparsers: Any) -> None:
         metavar="DIR",
         help="another sweep folder (e.g. the same sweep under the other protocol) whose claim "
         "verdicts stand beside this one's; repeatable",
+    )
+    p.add_argument(
+        "--arms",
+        action="store_true",
+        help="add tables with every experiment side by side (the arms of an ablation)",
     )
     p.add_argument(
         "--analysis",

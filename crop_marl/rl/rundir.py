@@ -1,6 +1,6 @@
 """The run directory: its files, named once here, and every read and write of them.
 
-A run directory (what :func:`crop_marl.train.train` writes, one per run) holds::
+A run directory (what :func:`crop_marl.rl.train.train` writes, one per run) holds::
 
     config.json    everything needed to rerun it (package versions and seed included)
     metrics.csv    one row per evaluation: steps, wall time, every return
@@ -22,9 +22,11 @@ What this module guarantees:
   ``done`` is written, so after a power loss a run with ``done`` is whole.
 - **No code runs from a run folder.** :meth:`RunDir.load_model` reads the policy's weights —
   ``policy.pth`` inside model.zip, a plain state dict — with ``torch.load(weights_only=True)`` into
-  a policy rebuilt from config.json. SB3's own loader unpickles the zip's ``data`` entry
-  (cloudpickle), which runs whatever code a crafted file holds; it is used only with
-  ``trust_pickle=True`` (``--trust-pickle`` on the command line).
+  a policy rebuilt from config.json (the optimizer's state likewise, and the plain numbers of the
+  zip's ``data`` JSON). SB3's own loader unpickles the pickled entries of ``data`` (cloudpickle),
+  which runs whatever code a crafted file holds; it is used only with ``trust_pickle=True``
+  (``--trust-pickle`` on the command line). model.zip itself is written by SB3 as before, so SB3
+  users load it with ``PPO.load``.
 - **Faults read as one line naming the path** (:func:`fs_error_line`), and names that become
   folders are checked before anything runs (:func:`check_name`).
 """
@@ -540,7 +542,7 @@ class RunDir:
         return data
 
     def load_config(self) -> RunConfig:
-        """The run's :class:`~crop_marl.train.RunConfig`, its fields checked.
+        """The run's :class:`~crop_marl.rl.train.RunConfig`, its fields checked.
 
         Raises:
             FileNotFoundError: no config.json.

@@ -1,9 +1,9 @@
 """Results of runs, read back from their directories, and the statistics reports draw from them.
 
-Everything here reads only what :func:`crop_marl.train.train` saved (config.json, metrics.csv,
+Everything here reads only what :func:`crop_marl.rl.train.train` saved (config.json, metrics.csv,
 summary.json, the ``done`` marker, an ``error.txt`` a sweep left; through
-:class:`crop_marl.rundir.RunDir`) and is pure numpy afterwards, so the claim checker and the tests
-can build :class:`RunData` tables of their own. A run that cannot be read is named with the
+:class:`crop_marl.rl.rundir.RunDir`) and is pure numpy afterwards, so the claim checker and the
+tests can build :class:`RunData` tables of their own. A run that cannot be read is named with the
 reason and left out; the others are read on.
 
 Conventions:
@@ -30,8 +30,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .rundir import RunDir
-from .rundir import read_metrics as read_metrics  # re-exported: the file format is RunDir's
+from ..rl.rundir import RunDir
+from ..rl.rundir import read_metrics as read_metrics  # re-exported: the file format is RunDir's
 
 VALIDATION = "validation"
 
@@ -224,7 +224,7 @@ def load_run(run_dir: str | Path, experiment: str | None = None) -> RunData:
         FileNotFoundError: no config.json.
         ValueError: unreadable files of a finished run (naming the file and the reason).
     """
-    from .registry import get_spec
+    from ..env.registry import get_spec
 
     run = RunDir(run_dir)
     run_dir = run.path
