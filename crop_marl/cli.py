@@ -209,8 +209,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _error_line(err: BaseException) -> str:
+    from .rl.rundir import fs_error_line
+
+    return fs_error_line(err) if isinstance(err, OSError) and err.filename else str(err)
+
+
 def video_path(video: Path, label: str, several: bool) -> Path:
-    """``--video`` itself for one env; ``NAME-<env>.gif`` beside it for each of several."""
+    """``--video`` itself for one recording; ``NAME-<label>.gif`` beside it for each of several."""
     if not several:
         return video
     safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in label)
@@ -218,34 +224,54 @@ def video_path(video: Path, label: str, several: bool) -> Path:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from .rl.train import evaluate_run  # torch: imported by the commands that evaluate
+    """Each run on each env; a run or env that fails is named with the reason, the rest go on
+    (exit status 2 if any failed). ``--video`` records each run's episodes on each env."""
+    from .rl.train import evaluate_run, load_run  # torch: imported by the commands that evaluate
 
     video = check_video_path(args.video) if args.video else None
-    rows = []
+    several = len(args.run_dir) * len(args.env) > 1
     det = None if args.deterministic is None else args.deterministic == "greedy"
-    for target in args.env:
-        recorder = EpisodeRecorder(args.video_episodes) if video else None
-        result = evaluate_run(args.run_dir, target, args.episodes, det, args.seed, recorder)
-        per_agent = " ".join(f"{r:.1f}" for r in result.agent_returns)
-        rows.append(
-            (
-                target,
-                len(result.lengths),
-                f"{result.mean_return:.2f}",
-                per_agent,
-                f"{result.success_rate:.0%}",
-                f"{result.hole_rate:.0%}",
-                f"{result.collisions_per_episode:.2f}",
-            )
-        )
-        if recorder is not None and video is not None:
-            path = write_video(recorder.frames(), video_path(video, target, len(args.env) > 1))
-            kept = len(recorder.states)
-            print(f"wrote {path} ({kept} episode{'s' * (kept != 1)}, {recorder.n_frames} frames)")
     columns = ("env", "episodes", "return", "per agent", "success", "holes", "collisions")
     right = ("episodes", "return", "success", "holes", "collisions")
-    print(format_table(columns, rows, f"evaluation of {args.run_dir}", right=right))
-    return 0
+    failed = 0
+    for run_dir in args.run_dir:
+        try:
+            loaded = load_run(run_dir, trust_pickle=args.trust_pickle)
+        except (OSError, ValueError) as err:
+            print(f"crop-marl evaluate: error: {_error_line(err)}", file=sys.stderr)
+            failed += 1
+            continue
+        rows = []
+        for target in args.env:
+            recorder = EpisodeRecorder(args.video_episodes) if video else None
+            try:
+                result = evaluate_run(
+                    run_dir, target, args.episodes, det, args.seed, loaded=loaded, record=recorder
+                )
+            except (OSError, ValueError) as err:
+                print(f"crop-marl evaluate: error: {_error_line(err)}", file=sys.stderr)
+                failed += 1
+                continue
+            per_agent = " ".join(f"{r:.1f}" for r in result.agent_returns)
+            rows.append(
+                (
+                    target,
+                    len(result.lengths),
+                    f"{result.mean_return:.2f}",
+                    per_agent,
+                    f"{result.success_rate:.0%}",
+                    f"{result.hole_rate:.0%}",
+                    f"{result.collisions_per_episode:.2f}",
+                )
+            )
+            if recorder is not None and video is not None:
+                label = target if len(args.run_dir) == 1 else f"{Path(run_dir).name}-{target}"
+                path = write_video(recorder.frames(), video_path(video, label, several))
+                kept, frames = len(recorder.states), recorder.n_frames
+                print(f"wrote {path} ({kept} episode{'s' * (kept != 1)}, {frames} frames)")
+        if rows:
+            print(format_table(columns, rows, f"evaluation of {run_dir}", right=right))
+    return 2 if failed else 0
 
 
 def cmd_play(args: argparse.Namespace) -> int:
@@ -351,7 +377,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--exact-out",
         dest="out_is_parent",
         action="store_false",
-        help="use --out itself as the run directory",
+        help="use --out itself as the run directory (a folder that holds anything but a previous "
+        "run's files is refused, never replaced)",
     )
     p.add_argument(
         "--vec",
@@ -370,8 +397,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_train, out_is_parent=True)
 
-    p = sub.add_parser("evaluate", help="evaluate a finished run on any envs")
-    p.add_argument("run_dir")
+    from .rl.rundir import TRUST_PICKLE_HELP
+
+    p = sub.add_parser("evaluate", help="evaluate finished runs on any envs")
+    p.add_argument("run_dir", nargs="+", help="finished run directories (one or more)")
     p.add_argument(
         "--env",
         action="append",
@@ -389,7 +418,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="FILE",
         help="record the episodes to FILE.gif (Pillow) or FILE.mp4 (crop-marl[video]); with "
-        "several --env, one file each, named FILE-<env>.gif",
+        "several runs or envs, one file each: FILE-<env>.gif, FILE-<run>-<env>.gif",
     )
     p.add_argument(
         "--video-episodes",
@@ -397,6 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=3,
         help="episodes in the video, the first ones (default 3; a maze protocol plays 100)",
     )
+    p.add_argument("--trust-pickle", action="store_true", help=TRUST_PICKLE_HELP)
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("demo", help="the paper's headline result in a few minutes")
@@ -421,8 +451,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(line, file=sys.stderr)
         return 1
-    except (ValueError, FileNotFoundError) as err:
-        print(f"crop-marl {args.command}: error: {err}", file=sys.stderr)
+    except (ValueError, OSError) as err:  # bad input, or a filesystem fault (named by path)
+        print(f"crop-marl {args.command}: error: {_error_line(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"crop-marl {args.command}: interrupted", file=sys.stderr)
