@@ -413,6 +413,7 @@ def test_observation_params_name_object_types_and_fill_in_defaults():
         "type": "object",
         "eta": 1,
         "objects": ["wall", "field", "goal", "hole"],
+        "ties": "reading",
     }
     assert observation_params(make_observation("radius")) == {"type": "radius", "rho": [2, 2]}
 
