@@ -19,6 +19,7 @@ Pools are pure functions of their arguments and cached, so every env copy in a p
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import lru_cache
 
 import numpy as np
@@ -35,12 +36,14 @@ def check_size(size: int) -> None:
         raise ValueError(f"maze size must be an odd integer >= 5, got {size!r}")
 
 
+# This project's candidate order (up, right, down, left) and the paper's (left, right, up, down),
+# two cells away, as (row, col) steps.
+_DFS_STEPS = ((-2, 0), (0, 2), (2, 0), (0, -2))
+_PAPER_STEPS = ((0, -2), (0, 2), (-2, 0), (2, 0))
+
+
 def _cell_neighbours(r: int, c: int, n: int) -> list[tuple[int, int]]:
-    return [
-        (r + dr, c + dc)
-        for dr, dc in ((-2, 0), (0, 2), (2, 0), (0, -2))
-        if 0 < r + dr < n - 1 and 0 < c + dc < n - 1
-    ]
+    return [(r + dr, c + dc) for dr, dc in _DFS_STEPS if 0 < r + dr < n - 1 and 0 < c + dc < n - 1]
 
 
 def _finish(grid: NDArray[np.int8], name: str) -> Layout:
@@ -49,8 +52,15 @@ def _finish(grid: NDArray[np.int8], name: str) -> Layout:
     return Layout(grid, np.array([[n - 2, 1]], dtype=np.int64), name)
 
 
-def dfs_maze(size: int, rng: np.random.Generator, name: str = "maze") -> Layout:
-    """One maze carved by randomized depth-first search starting at the agent's cell."""
+def _carve(
+    size: int, steps: tuple[tuple[int, int], ...], pick: Callable[[list[int]], int]
+) -> NDArray[np.int8]:
+    """A randomized depth-first carve from the agent's cell (size−2, 1) on an all-wall grid.
+
+    At each cell, the indices into ``steps`` of the unvisited cells two steps away (inside the
+    border) are listed in ``steps``' order and ``pick`` chooses one; the wall between is carved and
+    the search continues from there, stepping back when no candidate is left.
+    """
     check_size(size)
     grid = np.full((size, size), WALL, dtype=np.int8)
     start = (size - 2, 1)
@@ -58,19 +68,25 @@ def dfs_maze(size: int, rng: np.random.Generator, name: str = "maze") -> Layout:
     stack = [start]
     while stack:
         r, c = stack[-1]
-        options = [(nr, nc) for nr, nc in _cell_neighbours(r, c, size) if grid[nr, nc] == WALL]
-        if not options:
+        candidates = [
+            k
+            for k, (dr, dc) in enumerate(steps)
+            if 0 < r + dr < size - 1 and 0 < c + dc < size - 1 and grid[r + dr, c + dc] == WALL
+        ]
+        if not candidates:
             stack.pop()
             continue
-        nr, nc = options[int(rng.integers(len(options)))]
-        grid[(r + nr) // 2, (c + nc) // 2] = FIELD
-        grid[nr, nc] = FIELD
-        stack.append((nr, nc))
+        dr, dc = steps[pick(candidates)]
+        grid[r + dr // 2, c + dc // 2] = FIELD
+        grid[r + dr, c + dc] = FIELD
+        stack.append((r + dr, c + dc))
+    return grid
+
+
+def dfs_maze(size: int, rng: np.random.Generator, name: str = "maze") -> Layout:
+    """One maze carved by randomized depth-first search starting at the agent's cell."""
+    grid = _carve(size, _DFS_STEPS, lambda ks: ks[int(rng.integers(len(ks)))])
     return _finish(grid, name)
-
-
-# The paper's candidate order: left, right, up, down, two cells away (row, col).
-_PAPER_STEPS = ((0, -2), (0, 2), (-2, 0), (2, 0))
 
 
 def paper_maze(
@@ -84,26 +100,7 @@ def paper_maze(
     the authors' code, so successive calls continue their stream. A ``numpy.random.Generator``
     works too (its ``choice``: the same algorithm, other draws), for a fresh maze at each reset.
     """
-    check_size(size)
-    grid = np.full((size, size), WALL, dtype=np.int8)
-    start = (size - 2, 1)
-    grid[start] = FIELD
-    stack = [start]
-    while stack:
-        r, c = stack[-1]
-        candidates = [
-            k
-            for k, (dr, dc) in enumerate(_PAPER_STEPS)
-            if 0 < r + dr < size - 1 and 0 < c + dc < size - 1 and grid[r + dr, c + dc] == WALL
-        ]
-        if not candidates:
-            stack.pop()
-            continue
-        dr, dc = _PAPER_STEPS[int(rng.choice(candidates))]
-        grid[r + dr // 2, c + dc // 2] = FIELD
-        grid[r + dr, c + dc] = FIELD
-        stack.append((r + dr, c + dc))
-    return _finish(grid, name)
+    return _finish(_carve(size, _PAPER_STEPS, lambda ks: int(rng.choice(ks))), name)
 
 
 def wilson_maze(size: int, rng: np.random.Generator, name: str = "maze") -> Layout:
