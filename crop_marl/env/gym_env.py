@@ -33,7 +33,7 @@ from . import render as _render
 from .core import GridCore
 from .crop import ObservationSpec
 from .grid import GOAL_REWARD, HOLE_REWARD, STEP_REWARD
-from .parallel_env import HUMAN_TILE, RENDER_MODES, maze_options
+from .parallel_env import HUMAN_TILE, RENDER_MODES, check_render_mode, maze_options
 from .registry import EnvSpec
 
 NAMESPACE = "crop_marl"
@@ -59,10 +59,7 @@ class GridEnv(gymnasium.Env):
         generator: str | None = None,
         distinct: bool | None = None,
     ):
-        if render_mode is not None and render_mode not in RENDER_MODES:
-            raise ValueError(
-                f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}"
-            )
+        check_render_mode(render_mode)
         mazes = maze_options(
             size=size,
             pool_size=pool_size,

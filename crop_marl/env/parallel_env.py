@@ -89,6 +89,14 @@ from .crop import ObservationSpec
 from .registry import EnvSpec
 
 RENDER_MODES = ["ansi", "rgb_array", "human"]
+
+
+def check_render_mode(render_mode: str | None) -> None:
+    """Raises ValueError unless ``render_mode`` is None or one of :data:`RENDER_MODES`."""
+    if render_mode is not None and render_mode not in RENDER_MODES:
+        raise ValueError(f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}")
+
+
 VERSION = 0
 HUMAN_TILE = 48
 """Pixels per cell in the ``"human"`` window (rgb_array keeps :data:`crop_marl.env.render.TILE`)."""
@@ -145,10 +153,7 @@ class GridParallelEnv(ParallelEnv, EzPickle):
             generator,
             distinct,
         )
-        if render_mode is not None and render_mode not in RENDER_MODES:
-            raise ValueError(
-                f"render_mode must be one of {RENDER_MODES} or None, got {render_mode!r}"
-            )
+        check_render_mode(render_mode)
         mazes = maze_options(
             size=size,
             pool_size=pool_size,
