@@ -134,7 +134,7 @@ def test_config_json_records_the_resolved_targets_and_observation(
     shift = targets["HoleyGridShift"]
     assert shift["threshold"] == get_spec("HoleyGridShift").threshold == 38
     assert (shift["episodes"], shift["deterministic"], shift["is_pool"]) == (1, True, False)
-    assert (shift["n_agents"], shift["max_steps"]) == (1, 100)
+    assert (shift["n_agents"], shift["max_steps"], shift["step_limit"]) == (1, 100, "truncate")
     assert saved["observation_params"] == {"type": "radius", "rho": [2, 2]}
     assert make_observation(saved["observation_params"]) == make_observation("radius")
     assert shift["observation_params"] == saved["observation_params"]
