@@ -44,8 +44,8 @@ from typing import Any
 
 from ..env.engine import STEP_LIMITS
 from ..env.registry import get_spec
-from ..rl.choices import ALGOS
-from ..rl.train import EVAL_TIMINGS, RunConfig
+from ..rl.choices import ALGOS, EVAL_TIMINGS
+from ..rl.train import RunConfig
 
 TOP_KEYS = frozenset({"name", "description", "seeds", "defaults", "experiment", "method"})
 SHARED_KEYS = frozenset(

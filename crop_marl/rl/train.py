@@ -46,16 +46,12 @@ from ..env.crop import Composed, ObservationType, make_observation, observation_
 from ..env.engine import STEP_LIMITS
 from ..env.registry import Protocol, get_spec
 from . import schedules
-from .choices import ALGOS
+from .choices import ALGOS, EVAL_TIMINGS
 from .evaluate import EvalResult, run_episodes, sb3_policy
 from .vec import BACKENDS, make_vec_env
 
 ALGORITHMS: dict[str, type[OnPolicyAlgorithm]] = dict(zip(ALGOS, (PPO, A2C), strict=True))
 """The SB3 class of each ``RunConfig.algo``."""
-EVAL_TIMINGS = ("after_update", "before_update")
-"""When the protocol evaluates: after an update (each row scores the model that exists at its step
-count) or, as the paper's code does, at the end of a rollout before its update (the same models,
-each labelled one rollout later; an early stop then skips that update)."""
 EVAL_SEED = 1_000_003
 """Evaluation episodes of a run with seed s reset with seeds EVAL_SEED·(s+1) + e."""
 
