@@ -742,8 +742,6 @@ def _experiment_order(root: Path, names: list[str]) -> list[str]:
 
 def _set_name(root: Path) -> str:
     """A sweep folder's name for tables: its spec's name, else the folder's."""
-    import json
-
     try:
         return str(json.loads((root / "spec.json").read_text())["name"])
     except (OSError, ValueError, KeyError, TypeError):

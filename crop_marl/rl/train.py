@@ -138,7 +138,7 @@ class RunConfig:
         eval_timing: ``"after_update"`` or ``"before_update"`` (the paper's), see EVAL_TIMINGS.
         rad_eval_augment: evaluate RAD runs on augmented observations (the paper's code does).
         hyperparams: keyword overrides for the SB3 algorithm; ``learning_rate`` and ``ent_coef``
-            may be schedules (:mod:`crop_marl.schedules`).
+            may be schedules (:mod:`crop_marl.rl.schedules`).
         threads: torch threads (1 is fastest for these small networks).
         vec: vector-env backend, ``"supersuit"`` (the reference stack) or ``"native"`` (same
             results, faster); see :func:`crop_marl.rl.vec.make_vec_env`.
@@ -597,6 +597,7 @@ class ResolvedTarget:
         episodes, deterministic: the run's protocol on it: the config's overrides, else the env's.
         threshold: the env's solved bar (a pool's: the mean over its layouts).
         n_agents, max_steps: the env's agent count and step limit, defaults filled in.
+        step_limit: what reaching ``max_steps`` is (``truncate`` or ``terminate``).
         is_pool: the env draws its layout from a pool.
         observation: the observation type, its env-dependent defaults filled in.
         observation_space: what a policy acting on the env must take.
@@ -610,6 +611,7 @@ class ResolvedTarget:
     threshold: float
     n_agents: int
     max_steps: int
+    step_limit: str
     is_pool: bool
     observation: ObservationType
     observation_space: Any
@@ -636,6 +638,7 @@ class ResolvedTarget:
             "n_agents": self.n_agents,
             "random_start": bool(self.options["random_start"]),
             "max_steps": self.max_steps,
+            "step_limit": self.step_limit,
             "threshold": self.threshold,
             "episodes": self.episodes,
             "deterministic": self.deterministic,
@@ -674,6 +677,7 @@ def resolve_target(
         threshold=float(core.spec.threshold),
         n_agents=core.n_agents,
         max_steps=core.max_steps,
+        step_limit=core.step_limit,
         is_pool=core.spec.is_pool,
         observation=core.observation,
         observation_space=core.observation_space,
