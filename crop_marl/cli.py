@@ -1,4 +1,8 @@
-"""The ``crop-marl`` command line: envs, render, train, evaluate, demo, sweep, report, bench."""
+"""The ``crop-marl`` command line: envs, render, play, train, evaluate, demo, sweep, report, bench.
+
+``envs`` and the parser itself need only the environment suite; a command that needs an extra
+(``train`` for torch and SB3, ``human`` for pygame, …) says which in one line when it is missing.
+"""
 
 from __future__ import annotations
 
@@ -9,8 +13,47 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+from numpy.typing import NDArray
+
+from . import __version__
 from .argtypes import positive_int
 from .env.crop import make_observation, parse_observation_arg
+from .env.parallel_env import GridParallelEnv
+from .env.play import play
+from .env.registry import get_spec, names
+from .env.render import ansi, coverage_rgb, layout_rgb, mosaic, rgb_array
+from .experiments import bench, report, sweep
+from .rl.choices import ALGOS, VEC_BACKENDS
+from .rl.video import EpisodeRecorder, check_video_path, write_video
+from .tables import format_table
+
+EXTRAS = {
+    "torch": "train",
+    "stable_baselines3": "train",
+    "supersuit": "train",
+    "matplotlib": "train",
+    "tensorboard": "train",
+    "rich": "train",
+    "tqdm": "train",
+    "rliable": "train",
+    "PIL": "train",
+    "ray": "ray",
+    "pygame": "human",
+    "imageio": "video",
+    "imageio_ffmpeg": "video",
+}
+"""Top-level module → the extra of pyproject.toml that installs it."""
+EXTRA_NAMES = {"train": "training extra", "ray": "ray extra", "human": "human extra"}
+
+
+def missing_extra(command: str, err: ModuleNotFoundError) -> str | None:
+    """The one line that says which extra ``command`` needs, or None if ``err`` is no extra's."""
+    extra = EXTRAS.get((err.name or "").split(".")[0])
+    if extra is None:
+        return None
+    what = EXTRA_NAMES.get(extra, f"{extra} extra")
+    return f"crop-marl {command} needs the {what}: pip install 'crop-marl[{extra}]'"
 
 
 def _observation(text: str) -> Any:
@@ -29,48 +72,40 @@ OBS_HELP = (
 
 
 def cmd_envs(args: argparse.Namespace) -> int:
-    from rich.console import Console
-    from rich.table import Table
-
-    from .env.registry import get_spec, names
-
-    table = Table(title="crop_marl environments")
-    for col in (
-        "name",
-        "paper",
-        "agents",
-        "size",
-        "layouts",
-        "max steps",
-        "optimal",
-        "evaluated on",
-    ):
-        table.add_column(col)
+    rows = []
     for name in names():
         spec = get_spec(name)
         distinct = len(set(spec.layouts))
         layouts = f"{len(spec.layouts)} ({distinct} distinct)" if spec.is_pool else "1"
-        rows, cols = spec.layouts[0].shape
-        table.add_row(
-            name,
-            spec.paper,
-            str(spec.n_agents),
-            f"{rows}x{cols}",
-            layouts,
-            str(spec.max_steps),
-            f"{spec.optimal_return:g}",
-            ", ".join(spec.evaluate_on),
+        rows_, cols = spec.layouts[0].shape
+        rows.append(
+            (
+                name,
+                spec.paper,
+                spec.n_agents,
+                f"{rows_}x{cols}",
+                layouts,
+                spec.max_steps,
+                f"{spec.optimal_return:g}",
+                ", ".join(spec.evaluate_on),
+            )
         )
-    Console().print(table)
+    columns = ("name", "paper", "agents", "size", "layouts", "max steps", "optimal", "evaluated on")
+    print(format_table(columns, rows, "crop_marl environments", right=("agents", "max steps")))
     return 0
 
 
+def save_png(image: NDArray[np.uint8], path: str | Path) -> Path:
+    """Write an RGB array ((rows, cols, 3) uint8) as PNG, creating the folder."""
+    import matplotlib.image  # only this command writes PNGs: keep matplotlib out of the others
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    matplotlib.image.imsave(path, image)
+    return path
+
+
 def cmd_render(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from .env.parallel_env import GridParallelEnv
-    from .env.render import coverage_rgb, layout_rgb, mosaic, rgb_array, save_png
-
     env = GridParallelEnv(
         args.env,
         observation=args.observation,
@@ -94,15 +129,12 @@ def cmd_render(args: argparse.Namespace) -> int:
         + (f", {core.observation.describe()})" if args.observation else ")")
     )
     if args.ansi:
-        from .env.render import ansi
-
         print(ansi(core.world))
     return 0
 
 
 def _config_from_args(args: argparse.Namespace):
-    from .env.registry import get_spec
-    from .rl.train import RunConfig
+    from .rl.train import RunConfig  # torch: imported by the commands that train or evaluate
 
     stop = None
     if args.stop is not None:
@@ -178,29 +210,75 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _error_line(err: BaseException) -> str:
+    from .rl.rundir import fs_error_line
+
+    return fs_error_line(err) if isinstance(err, OSError) and err.filename else str(err)
+
+
+def video_path(video: Path, label: str, several: bool) -> Path:
+    """``--video`` itself for one recording; ``NAME-<label>.gif`` beside it for each of several."""
+    if not several:
+        return video
+    safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in label)
+    return video.with_name(f"{video.stem}-{safe}{video.suffix}")
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from rich.console import Console
-    from rich.table import Table
+    """Each run on each env; a run or env that fails is named with the reason, the rest go on
+    (exit status 2 if any failed). ``--video`` records each run's episodes on each env."""
+    from .rl.train import evaluate_run, load_run  # torch: imported by the commands that evaluate
 
-    from .rl.train import evaluate_run
-
-    table = Table(title=f"evaluation of {args.run_dir}")
-    for col in ("env", "episodes", "return", "per agent", "success", "holes", "collisions"):
-        table.add_column(col)
+    video = check_video_path(args.video) if args.video else None
+    several = len(args.run_dir) * len(args.env) > 1
     det = None if args.deterministic is None else args.deterministic == "greedy"
-    for target in args.env:
-        result = evaluate_run(args.run_dir, target, args.episodes, det, args.seed)
-        per_agent = " ".join(f"{r:.1f}" for r in result.agent_returns)
-        table.add_row(
-            target,
-            str(len(result.lengths)),
-            f"{result.mean_return:.2f}",
-            per_agent,
-            f"{result.success_rate:.0%}",
-            f"{result.hole_rate:.0%}",
-            f"{result.collisions_per_episode:.2f}",
-        )
-    Console().print(table)
+    columns = ("env", "episodes", "return", "per agent", "success", "holes", "collisions")
+    right = ("episodes", "return", "success", "holes", "collisions")
+    failed = 0
+    for run_dir in args.run_dir:
+        try:
+            loaded = load_run(run_dir, trust_pickle=args.trust_pickle)
+        except (OSError, ValueError) as err:
+            print(f"crop-marl evaluate: error: {_error_line(err)}", file=sys.stderr)
+            failed += 1
+            continue
+        rows = []
+        for target in args.env:
+            recorder = EpisodeRecorder(args.video_episodes) if video else None
+            try:
+                result = evaluate_run(
+                    run_dir, target, args.episodes, det, args.seed, loaded=loaded, record=recorder
+                )
+            except (OSError, ValueError) as err:
+                print(f"crop-marl evaluate: error: {_error_line(err)}", file=sys.stderr)
+                failed += 1
+                continue
+            per_agent = " ".join(f"{r:.1f}" for r in result.agent_returns)
+            rows.append(
+                (
+                    target,
+                    len(result.lengths),
+                    f"{result.mean_return:.2f}",
+                    per_agent,
+                    f"{result.success_rate:.0%}",
+                    f"{result.hole_rate:.0%}",
+                    f"{result.collisions_per_episode:.2f}",
+                )
+            )
+            if recorder is not None and video is not None:
+                label = target if len(args.run_dir) == 1 else f"{Path(run_dir).name}-{target}"
+                path = write_video(recorder.frames(), video_path(video, label, several))
+                kept, frames = len(recorder.states), recorder.n_frames
+                print(f"wrote {path} ({kept} episode{'s' * (kept != 1)}, {frames} frames)")
+        if rows:
+            print(format_table(columns, rows, f"evaluation of {run_dir}", right=right))
+    return 2 if failed else 0
+
+
+def cmd_play(args: argparse.Namespace) -> int:
+    env = GridParallelEnv(args.env, n_agents=args.n_agents, random_start=args.random_start)
+    episodes = play(env, seed=args.seed)
+    print(f"played {len(episodes)} episode{'s' * (len(episodes) != 1)}")
     return 0
 
 
@@ -216,6 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="crop-marl",
         description="CROP (Compact Reshaped Observation Processing) on holey gridworlds and mazes.",
     )
+    parser.add_argument("--version", action="version", version=f"crop-marl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("envs", help="list the registered environments")
@@ -237,10 +316,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ansi", action="store_true", help="also print the map as text")
     p.set_defaults(func=cmd_render)
 
+    p = sub.add_parser(
+        "play",
+        help="play an environment from the keyboard (arrows / WASD; several agents in turn)",
+        description="Arrow keys or W A S D move the agent whose turn it is (framed in yellow); "
+        "with several agents each chooses in turn and the env steps once all have. r restarts, "
+        "q or Escape quits. Needs pygame: pip install 'crop-marl[human]'.",
+    )
+    p.add_argument("env", help="registered name or layout file")
+    p.add_argument("--n-agents", type=positive_int, default=None)
+    p.add_argument("--random-start", action="store_true")
+    p.add_argument("--seed", type=int, default=0, help="the first episode's reset seed")
+    p.set_defaults(func=cmd_play)
+
     p = sub.add_parser("train", help="train one run with the paper's protocol")
     p.add_argument("--env", default="HoleyGrid", help="training env (name or layout file)")
     p.add_argument("--observation", type=_observation, default=None, help=OBS_HELP)
-    p.add_argument("--algo", choices=["ppo", "a2c"], default="ppo")
+    p.add_argument("--algo", choices=ALGOS, default="ppo")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=positive_int, default=1_000_000, help="step budget (default 1M)")
     p.add_argument(
@@ -286,11 +378,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--exact-out",
         dest="out_is_parent",
         action="store_false",
-        help="use --out itself as the run directory",
+        help="use --out itself as the run directory (a folder that holds anything but a previous "
+        "run's files is refused, never replaced)",
     )
     p.add_argument(
         "--vec",
-        choices=["supersuit", "native"],
+        choices=VEC_BACKENDS,
         default="supersuit",
         help="vector env: supersuit's stack (reference) or the native one (same results, faster)",
     )
@@ -299,7 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
         dest="fast_torch",
         action="store_false",
         help="train with torch's default Adam loop and distribution argument checks (the same "
-        "algorithm, ~25%% slower)",
+        "algorithm, slower: crop-marl bench compares train.native_fast_torch.* and train.native.*)",
     )
     p.add_argument(
         "--trainer",
@@ -312,8 +405,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_train, out_is_parent=True)
 
-    p = sub.add_parser("evaluate", help="evaluate a finished run on any envs")
-    p.add_argument("run_dir")
+    from .rl.rundir import TRUST_PICKLE_HELP
+
+    p = sub.add_parser("evaluate", help="evaluate finished runs on any envs")
+    p.add_argument("run_dir", nargs="+", help="finished run directories (one or more)")
     p.add_argument(
         "--env",
         action="append",
@@ -325,6 +420,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--actions", dest="deterministic", choices=["greedy", "sampled"], default=None)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--video",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="record the episodes to FILE.gif (Pillow) or FILE.mp4 (crop-marl[video]); with "
+        "several runs or envs, one file each: FILE-<env>.gif, FILE-<run>-<env>.gif",
+    )
+    p.add_argument(
+        "--video-episodes",
+        type=positive_int,
+        default=3,
+        help="episodes in the video, the first ones (default 3; a maze protocol plays 100)",
+    )
+    p.add_argument("--trust-pickle", action="store_true", help=TRUST_PICKLE_HELP)
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("demo", help="the paper's headline result in a few minutes")
@@ -332,8 +442,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=positive_int, default=200_000, help="budget per run")
     p.set_defaults(func=cmd_demo)
-
-    from .experiments import bench, report, sweep
 
     for module in (sweep, report, bench):
         module.add_parser(sub)
@@ -345,8 +453,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"crop-marl {args.command}: error: {err}", file=sys.stderr)
+    except ModuleNotFoundError as err:
+        line = missing_extra(args.command, err)
+        if line is None:
+            raise
+        print(line, file=sys.stderr)
+        return 1
+    except (ValueError, OSError) as err:  # bad input, or a filesystem fault (named by path)
+        print(f"crop-marl {args.command}: error: {_error_line(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"crop-marl {args.command}: interrupted", file=sys.stderr)

@@ -232,23 +232,37 @@ def test_methods_of_equal_observation_size_share_a_batch(tmp_path: Path) -> None
 
 
 @pytest.mark.parametrize(
+    "hyper",
+    [
+        {"target_kl": 0.01},
+        {"use_sde": True},
+        {"policy_kwargs": {"net_arch": [32]}},
+        {"clip_range_vf": 0.2},
+    ],
+    ids=lambda h: next(iter(h)),
+)
+def test_sb3_features_it_does_not_implement_are_refused(hyper: dict[str, Any]) -> None:
+    bad = config(hyperparams=hyper)
+    (key,) = hyper
+    reason = unsupported(bad)
+    assert reason is not None and key in reason and "trainer 'sb3'" in reason
+    with pytest.raises(ValueError, match=f"trainer 'batched' cannot train this run.*{key}"):
+        bad.check_fields()
+    config(trainer="sb3", hyperparams=hyper).check_fields()  # names and types are SB3's
+
+
+@pytest.mark.parametrize(
     ("hyper", "match"),
     [
-        ({"target_kl": 0.01}, "target_kl"),
-        ({"use_sde": True}, "use_sde"),
-        ({"policy_kwargs": {"net_arch": [32]}}, "policy_kwargs"),
-        ({"clip_range_vf": 0.2}, "clip_range_vf"),
-        ({"learning_rate": "lin_3e-4"}, "learning_rate must be a number"),
+        ({"learning_rate": "lin_3e-4"}, "learning_rate must be a number or a schedule"),
         ({"n_epochs": 2.5}, "n_epochs must be an integer"),
     ],
 )
-def test_unsupported_hyperparams_are_refused(hyper: dict[str, Any], match: str) -> None:
-    bad = config(hyperparams=hyper)
-    reason = unsupported(bad)
+def test_values_it_cannot_stack_are_named(hyper: dict[str, Any], match: str) -> None:
+    reason = unsupported(config(hyperparams=hyper))
     assert reason is not None and match in reason
-    with pytest.raises(ValueError, match="trainer 'batched' cannot train this run"):
-        bad.validate()
-    config(trainer="sb3", hyperparams=hyper if "learning_rate" not in hyper else {}).validate()
+    with pytest.raises(ValueError, match="must be"):  # the run's own checks refuse them first
+        config(hyperparams=hyper).check_fields()
 
 
 def test_bad_trainer_and_device() -> None:

@@ -3,6 +3,7 @@ batch dies, busy locks, failures, the --trainer override and the Ray backend (ti
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -184,10 +185,13 @@ def test_a_busy_run_of_a_batch_is_reported_and_the_rest_trains(tmp_path: Path) -
 
 
 def test_a_failing_batch_is_recorded_and_retried(tmp_path: Path) -> None:
-    text = SPEC.replace("seeds = 2", "seeds = 1") + (
-        '\n[[method]]\nobservation = "action"\nhyperparams = { batch_size = 1 }\n'
-    )  # accepted by the batched trainer's checks, refused by SB3 when the model is built
-    spec = write(tmp_path / "s.toml", text)
+    text = SPEC.replace("seeds = 2", "seeds = 1") + '\n[[method]]\nobservation = "action"\n'
+    # validation refuses a bad config before a sweep starts; one that goes bad after it (here:
+    # edited in the parsed spec) fails in its batch's worker, which validates again
+    spec = load_spec(write(tmp_path / "s.toml", text))
+    methods = list(spec.methods)
+    methods[3] = {**methods[3], "hyperparams": {"batch_size": 1}}  # PPO refuses it when built
+    spec = dataclasses.replace(spec, methods=tuple(methods))
     out = tmp_path / "out"
     result = run_sweep(spec, out, workers=2, device="cpu")
     assert result.exit_code == 1

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import DESIGN_LAYOUTS, OPTIMAL_RETURNS
+from conftest import OPTIMAL_RETURNS, PAPER_LAYOUTS
 
 import crop_marl
 from crop_marl.env import grid
@@ -14,6 +15,7 @@ from crop_marl.env.grid import (
     LayoutError,
     extra_starts,
     free_cells,
+    goal_distances,
     load_layout,
     optimal_return,
     parse_layout,
@@ -21,10 +23,11 @@ from crop_marl.env.grid import (
 )
 from crop_marl.env.registry import get_spec
 
-HOLEY = "\n".join(DESIGN_LAYOUTS["HoleyGrid"])
+HOLEY = "\n".join(PAPER_LAYOUTS["HoleyGrid"])
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_cell_codes_and_actions_match_the_design_table():
+def test_cell_codes_and_actions_match_the_rules_table():
     codes = (grid.WALL, grid.FIELD, grid.AGENT, grid.GOAL, grid.HOLE, grid.OTHER)
     assert codes == (0, 1, 2, 3, 4, 5)
     np.testing.assert_array_equal(grid.ACTIONS, [(-1, 0), (0, 1), (1, 0), (0, -1)])
@@ -83,7 +86,7 @@ def test_layout_equality_ignores_starts_and_hashes_by_grid():
 
 @pytest.mark.parametrize("name", list(OPTIMAL_RETURNS))
 def test_optimal_return_of_every_named_layout(name):
-    layout = parse_layout("\n".join(DESIGN_LAYOUTS[name]), name)
+    layout = parse_layout("\n".join(PAPER_LAYOUTS[name]), name)
     assert optimal_return(layout) == OPTIMAL_RETURNS[name]
     assert optimal_return(get_spec(name).layouts[0]) == OPTIMAL_RETURNS[name]
     # paper's alias names of the holey layouts share the same numbers
@@ -99,6 +102,22 @@ def test_shortest_path_avoids_holes_and_reports_unreachable():
     walled[1, 2] = grid.HOLE
     assert shortest_path(walled, (1, 1)) is None
     assert shortest_path(layout.grid, (1, 5)) == 0
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_one_search_from_the_goals_equals_a_search_from_every_cell(seed):
+    rng = np.random.default_rng(seed)
+    shape = tuple(rng.integers(3, 14, size=2))
+    # walls, fields, holes and a few goals anywhere (borders included: no layout rules here)
+    kinds = [grid.WALL, grid.FIELD, grid.HOLE, grid.GOAL]
+    codes = rng.choice(kinds, p=[0.2, 0.6, 0.15, 0.05], size=shape).astype(np.int8)
+    dist = goal_distances(codes)
+    assert dist.shape == codes.shape
+    for r, c in np.argwhere(codes == grid.FIELD):
+        expected = shortest_path(codes, (int(r), int(c)))
+        assert dist[r, c] == (-1 if expected is None else expected), (r, c)
+    assert (dist[codes == grid.GOAL] == 0).all()
+    assert (dist[(codes == grid.WALL) | (codes == grid.HOLE)] == -1).all()
 
 
 def test_free_cells_are_field_cells_in_reading_order():
@@ -119,6 +138,18 @@ def test_extra_starts_fill_column_one_then_the_next():
         extra_starts(layout, 29)
 
 
+def test_a_binary_or_huge_layout_file_is_an_error_naming_the_file(tmp_path):
+    binary = tmp_path / "map.txt"
+    binary.write_bytes(b"#####\n#A\xffG#\n#####\n")
+    expected = rf"{re.escape(str(binary))}: not a text layout: byte 0xff at offset 8 is not UTF-8"
+    with pytest.raises(LayoutError, match=expected):
+        load_layout(binary)
+    huge = tmp_path / "huge.txt"
+    huge.write_bytes(b"#" * (grid.MAX_LAYOUT_BYTES + 1))
+    with pytest.raises(LayoutError, match=rf"{re.escape(str(huge))}: .* is no layout"):
+        load_layout(huge)
+
+
 @pytest.mark.parametrize("n", [2, 4])
 @pytest.mark.parametrize(
     "base", ["HoleyGrid", "HoleyGridShift", "HoleyGridShift2", "HoleyGridTarget"]
@@ -131,10 +162,34 @@ def test_multi_agent_layout_files_add_starts_on_column_one(base, n):
     assert (multi.starts[:, 1] == 1).all()
 
 
-@pytest.mark.parametrize("name", list(DESIGN_LAYOUTS))
-def test_layout_files_match_the_design(name):
+@pytest.mark.parametrize("name", list(PAPER_LAYOUTS))
+def test_layout_files_match_the_rules(name):
     layout = get_spec(name).layouts[0]
-    assert layout.to_text() == "\n".join(DESIGN_LAYOUTS[name])
+    assert layout.to_text() == "\n".join(PAPER_LAYOUTS[name])
+
+
+def _maps_drawn_in(markdown: str) -> dict[str, list[str]]:
+    """The maps of the page's code blocks, drawn side by side under a line of their names."""
+    maps: dict[str, list[str]] = {}
+    for block in re.findall(r"```\n(.*?)```", markdown, flags=re.DOTALL):
+        header, *rows = block.splitlines()
+        for name in re.finditer(r"\S+", header):
+            col = name.start()
+            width = len(rows[0][col:].split(" ")[0])  # a map's first row is all wall
+            body = []
+            for row in rows:
+                if not row[col : col + width].strip():
+                    break
+                body.append(row[col : col + width])
+            maps[name.group()] = body
+    return maps
+
+
+def test_the_rules_page_draws_the_maps_the_tests_hold():
+    page = ROOT / "docs" / "rules.md"
+    if not page.is_file():
+        pytest.skip("docs/ is not in this copy (an sdist)")
+    assert _maps_drawn_in(page.read_text(encoding="utf-8")) == PAPER_LAYOUTS
 
 
 # ---------------------------------------------------------------- bad layout files, one per class

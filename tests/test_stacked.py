@@ -29,7 +29,7 @@ from crop_marl.rl.stacked import (
     ppo_update,
     with_ones,
 )
-from crop_marl.rl.train import use_fused_adam
+from crop_marl.rl.train import fast_torch_kwargs
 from crop_marl.rl.vec import make_vec_env
 
 PERM_SEED = 123
@@ -182,9 +182,11 @@ def test_gae_matches_sb3_buffer() -> None:
 )
 @pytest.mark.parametrize("fused", [False, True], ids=["sb3-adam", "fused-adam"])
 def test_ppo_update_matches_sb3_train(hyper: dict[str, Any], fused: bool) -> None:
-    model = sb3_rollout(PPO, **hyper)
-    if fused:
-        assert use_fused_adam(model.policy)
+    n_envs = hyper.get("n_envs", 2)
+    kwargs = {k: v for k, v in hyper.items() if k != "n_envs"}
+    # fast_torch's optimizer, as train() builds it (SB3's Adam through torch's fused kernel)
+    model = sb3_rollout(PPO, n_envs=n_envs, **fast_torch_kwargs("ppo", fused, kwargs))
+    assert model.policy.optimizer.defaults.get("fused") is (True if fused else None)
     stack = stacked_from([model])
     before = [p.detach().clone() for p in model.policy.parameters()]
     data, _ = rollout_of([model], stack)

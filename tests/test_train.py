@@ -19,18 +19,21 @@ import torch
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.logger import Logger
 
-import crop_marl.rl.train as train_module
+import crop_marl.rl.rundir as rundir_module
+from crop_marl.env.crop import make_observation
+from crop_marl.env.registry import get_spec
 from crop_marl.rl.train import (
     EvalTarget,
     ProtocolEval,
     RunConfig,
     distribution_checks,
     evaluate_run,
+    fast_torch_kwargs,
     fast_torch_learning,
     is_finished,
     load_run,
+    resolve_target,
     train,
-    use_fused_adam,
 )
 from crop_marl.rl.vec import make_vec_env
 
@@ -73,7 +76,7 @@ def radius_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     )
     writes: list[tuple[str, set[str]]] = []
     evaluated: list[tuple[int, list[torch.Tensor]]] = []
-    write_atomic, evaluate_all = train_module.write_atomic, ProtocolEval.evaluate_all
+    write_atomic, evaluate_all = rundir_module.write_atomic, ProtocolEval.evaluate_all
 
     def recording_write(path: Path, text: str) -> None:
         writes.append((path.name, {p.name for p in path.parent.iterdir()}))
@@ -84,7 +87,7 @@ def radius_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         return evaluate_all(self)
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(train_module, "write_atomic", recording_write)
+        mp.setattr(rundir_module, "write_atomic", recording_write)
         mp.setattr(ProtocolEval, "evaluate_all", recording_evaluate)
         summary = train(config, run_dir)
     return {
@@ -114,6 +117,49 @@ def test_run_directory_contents(radius_run: dict[str, Any]) -> None:
     assert same_json(summary, radius_run["summary"])
     config, model = load_run(run_dir)
     assert config == radius_run["config"] and model.num_timesteps == summary["steps"]
+
+
+def test_config_json_records_the_resolved_targets_and_observation(
+    radius_run: dict[str, Any],
+) -> None:
+    """What reports read instead of re-deriving it: each target's env, bar and protocol."""
+    saved = json.loads((radius_run["dir"] / "config.json").read_text())
+    targets = {t["label"]: t for t in saved["targets"]}
+    assert list(targets) == ["validation", "HoleyGridShift", "HoleyGridTarget"]
+    columns = {k.split("/")[0] for k in read_metrics(radius_run["dir"])[0] if "/" in k}
+    assert columns == set(targets)
+    validation = targets["validation"]
+    assert validation["env"] == "HoleyGrid" and validation["threshold"] == 40
+    assert validation["threshold"] == radius_run["summary"]["threshold"]
+    shift = targets["HoleyGridShift"]
+    assert shift["threshold"] == get_spec("HoleyGridShift").threshold == 38
+    assert (shift["episodes"], shift["deterministic"], shift["is_pool"]) == (1, True, False)
+    assert (shift["n_agents"], shift["max_steps"], shift["step_limit"]) == (1, 100, "truncate")
+    assert saved["observation_params"] == {"type": "radius", "rho": [2, 2]}
+    assert make_observation(saved["observation_params"]) == make_observation("radius")
+    assert shift["observation_params"] == saved["observation_params"]
+
+
+def test_resolve_target_gives_the_run_protocol_and_the_envs_own() -> None:
+    config = RunConfig(env="Maze7", observation="object", eval_episodes=5)
+    validation = resolve_target(config)
+    assert validation.label == "validation" and validation.options == config.env_options()
+    pool = resolve_target(config, "Mazes7")
+    assert (
+        pool.label == "Mazes7" and pool.is_pool and pool.threshold == get_spec("Mazes7").threshold
+    )
+    assert (pool.episodes, pool.deterministic) == (5, False)  # the run's override
+    assert (pool.protocol.episodes, pool.protocol.deterministic) == (100, False)  # the env's
+    # Object's types are the env's: a maze has no holes, so three types, bound per target
+    assert (
+        pool.observation.types == validation.observation.types and len(pool.observation.types) == 3
+    )
+    holey = resolve_target(config, "HoleyGrid:n_agents=2")
+    assert holey.label == "HoleyGrid@2a" and holey.n_agents == 2
+    assert holey.unfit(pool.observation_space) == (
+        "HoleyGrid@2a: observation shape (5, 2) != the policy's (3, 2)"
+    )
+    assert pool.unfit(validation.observation_space) is None
 
 
 def test_done_is_written_last(radius_run: dict[str, Any]) -> None:
@@ -234,23 +280,26 @@ def test_same_seed_same_metrics_other_seed_other_metrics(tmp_path: Path) -> None
 
 def test_unfinished_run_is_redone_finished_run_left_alone_unless_forced(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
-    run_dir.mkdir()
-    (run_dir / "metrics.csv").write_text("steps\n999999\n")  # a crashed run's leftovers
-    (run_dir / "stale").write_text("")
+    (run_dir / "tb").mkdir(parents=True)
+    # a crashed run's leftovers: run files only (anything else is refused, tests/test_faults.py)
+    (run_dir / "metrics.csv").write_text("steps\n999999\n")
+    (run_dir / ".model.tmp.zip").write_text("half a model")
+    (run_dir / "tb" / "events.out.tfevents.1.host.1.0").write_text("")
     config = RunConfig(observation="radius", steps=512, eval_every=512, **TINY)
 
     summary = train(config, run_dir)
-    assert is_finished(run_dir) and not (run_dir / "stale").exists()
+    assert is_finished(run_dir) and not (run_dir / ".model.tmp.zip").exists()
     assert [r["steps"] for r in read_metrics(run_dir)] == ["0", "512"]
+    assert not (run_dir / "tb" / "events.out.tfevents.1.host.1.0").exists()
 
     done, model = (run_dir / "done").read_text(), (run_dir / "model.zip").read_bytes()
-    (run_dir / "marker").write_text("")
+    (run_dir / "error.txt").write_text("from an earlier attempt\n")
     assert same_json(train(config, run_dir), summary)  # finished: nothing is redone
-    assert (run_dir / "marker").exists() and (run_dir / "done").read_text() == done
+    assert (run_dir / "error.txt").exists() and (run_dir / "done").read_text() == done
     assert (run_dir / "model.zip").read_bytes() == model
 
     train(config, run_dir, force=True)
-    assert is_finished(run_dir) and not (run_dir / "marker").exists()
+    assert is_finished(run_dir) and not (run_dir / "error.txt").exists()
 
 
 # --- early stopping -----------------------------------------------------------------------------
@@ -377,11 +426,28 @@ def test_eval_target_parsing() -> None:
 # --- fast_torch: the same algorithm, faster ----------------------------------------------------
 
 
-def _ppo_parameters_after(updates: int, fast_torch: bool) -> torch.Tensor:
+def _ppo_parameters_after(
+    updates: int, fast_torch: bool, optimizer: str = "policy_kwargs"
+) -> torch.Tensor:
+    """PPO's parameters after ``updates`` updates; ``optimizer`` says how a fused Adam is made:
+    ``policy_kwargs`` (what train() does), ``rebuilt`` (replaced after construction, as this
+    project did before) or ``fused_only`` (``optimizer_kwargs=dict(fused=True)`` alone)."""
     venv = make_vec_env({"env": "HoleyGrid", "observation": "radius"}, 2, seed=0, backend="native")
-    model = PPO("MlpPolicy", venv, seed=0, device="cpu", n_steps=64, batch_size=32)
+    hyper: dict = {"n_steps": 64, "batch_size": 32}
+    if optimizer == "policy_kwargs":
+        hyper = fast_torch_kwargs("ppo", fast_torch, hyper)
+    elif optimizer == "fused_only":
+        hyper["policy_kwargs"] = {"optimizer_kwargs": {"fused": True}}
+    model = PPO("MlpPolicy", venv, seed=0, device="cpu", **hyper)
+    if optimizer == "rebuilt":
+        settings = {k: v for k, v in model.policy.optimizer.defaults.items() if k != "foreach"}
+        model.policy.optimizer = torch.optim.Adam(
+            model.policy.parameters(), **{**settings, "fused": True}
+        )
     with fast_torch_learning(model, fast_torch):  # what train() runs
-        assert bool(model.policy.optimizer.defaults.get("fused")) is fast_torch
+        assert bool(model.policy.optimizer.defaults.get("fused")) is (
+            fast_torch or optimizer != "policy_kwargs"
+        )
         model.learn(total_timesteps=updates * 128)
     return torch.nn.utils.parameters_to_vector(model.policy.parameters()).detach()
 
@@ -395,20 +461,36 @@ def test_fast_torch_trains_the_same_parameters_to_float_rounding() -> None:
     assert torch.allclose(reference, fast, rtol=0, atol=1e-5)
 
 
-def test_fused_adam_keeps_every_setting_and_leaves_other_optimizers() -> None:
+def test_sb3_building_fused_adam_equals_rebuilding_it_but_only_with_sb3s_eps() -> None:
+    built = _ppo_parameters_after(4, fast_torch=True)
+    # the optimizer SB3 builds from policy_kwargs is the one this project rebuilt before: the
+    # same parameters bit for bit
+    assert torch.equal(built, _ppo_parameters_after(4, fast_torch=True, optimizer="rebuilt"))
+    # optimizer_kwargs=dict(fused=True) alone drops the eps = 1e-5 SB3 sets only without any
+    # optimizer_kwargs: torch's 1e-8 then gives other updates
+    fused_only = _ppo_parameters_after(4, fast_torch=True, optimizer="fused_only")
+    assert not torch.allclose(built, fused_only, rtol=0, atol=1e-4)
+
+
+def test_fast_torch_kwargs_set_fused_adam_for_ppo_only_and_keep_a_runs_own_optimizer() -> None:
     venv = make_vec_env({"env": "HoleyGrid", "observation": "full"}, 2, seed=0)
-    ppo = PPO("MlpPolicy", venv, seed=0, device="cpu", learning_rate=1e-3)
-    before = dict(ppo.policy.optimizer.defaults)
-    assert use_fused_adam(ppo.policy)
-    after = ppo.policy.optimizer.defaults
-    assert after["fused"] is True and after["eps"] == 1e-5 == before["eps"]
-    assert {k: v for k, v in after.items() if k not in ("fused", "foreach")} == {
-        k: v for k, v in before.items() if k not in ("fused", "foreach")
+    hyper = fast_torch_kwargs(
+        "ppo", True, {"learning_rate": 1e-3, "policy_kwargs": {"net_arch": [8]}}
+    )
+    ppo = PPO("MlpPolicy", venv, seed=0, device="cpu", **hyper)
+    settings = ppo.policy.optimizer.defaults
+    assert settings["fused"] is True and settings["eps"] == 1e-5 and settings["lr"] == 1e-3
+    assert ppo.policy.net_arch == [8]  # the run's other policy_kwargs stay
+    default = PPO("MlpPolicy", venv, seed=0, device="cpu", learning_rate=1e-3)
+    assert {k: v for k, v in settings.items() if k not in ("fused", "foreach")} == {
+        k: v for k, v in default.policy.optimizer.defaults.items() if k not in ("fused", "foreach")
     }
-    assert not use_fused_adam(ppo.policy)  # already fused
-    a2c = A2C("MlpPolicy", venv, seed=0, device="cpu")
-    rmsprop = a2c.policy.optimizer
-    assert not use_fused_adam(a2c.policy) and a2c.policy.optimizer is rmsprop
+    assert fast_torch_kwargs("ppo", False, {"n_steps": 8}) == {"n_steps": 8}
+    assert fast_torch_kwargs("a2c", True, {}) == {}  # RMSprop has no fused kernel
+    own = {"policy_kwargs": {"optimizer_kwargs": {"eps": 1e-3}}}
+    assert fast_torch_kwargs("ppo", True, own) == own
+    a2c = A2C("MlpPolicy", venv, seed=0, device="cpu", **fast_torch_kwargs("a2c", True, {}))
+    assert type(a2c.policy.optimizer) is torch.optim.RMSprop
 
 
 def test_distribution_checks_are_restored_and_a_diverged_run_still_fails() -> None:

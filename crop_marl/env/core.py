@@ -7,6 +7,7 @@ generator it is given, and turns the engine's state into each agent's observatio
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import lru_cache
 from typing import Any
 
@@ -16,10 +17,11 @@ from numpy.typing import NDArray
 
 from .crop import ObservationSpec, ObservationType, full_space, make_observation
 from .engine import BLOCKED_BY_AGENT, FELL_IN_HOLE, REACHED_GOAL, GridWorld
-from .grid import OTHER, Layout, extra_starts, free_cells, shortest_path
+from .grid import FIELD, HOLE, OTHER, Layout, extra_starts
 from .registry import EnvSpec, get_spec
 
 MAX_STEPS_LIMIT = 100_000
+_FIRST = [0]  # the one agent of a one-agent env, still acting (never mutated)
 
 
 @lru_cache(maxsize=256)
@@ -31,14 +33,21 @@ def _starts(layout: Layout, n_agents: int) -> NDArray[np.int64]:
 
 @lru_cache(maxsize=256)
 def _start_cells(layout: Layout) -> NDArray[np.int64]:
-    """Field cells from which a goal can be reached: where random starts may fall."""
-    cells = [c for c in free_cells(layout.grid) if shortest_path(layout.grid, tuple(c)) is not None]
-    return np.array(cells, dtype=np.int64)
+    """(k, 2) Field cells from which a goal can be reached, in reading order: where random starts
+    may fall (one search from the goals, :attr:`Layout.distances`)."""
+    return np.argwhere((layout.grid == FIELD) & (layout.distances >= 0)).astype(np.int64)
 
 
 @lru_cache(maxsize=64)
 def _features(layouts: tuple[Layout, ...]) -> frozenset[int]:
     return frozenset().union(*(layout.features for layout in layouts))
+
+
+def _state_space(shape: tuple[int, int], n_agents: int) -> Box:
+    """The space of :meth:`GridCore.state`: plane 0 cell codes up to Hole, agent planes 0/1."""
+    high = np.ones((1 + n_agents, *shape), dtype=np.int8)
+    high[0] = HOLE
+    return Box(np.zeros_like(high), high, dtype=np.int8)
 
 
 def _check_int(name: str, value: Any, low: int, high: int) -> int:
@@ -64,6 +73,8 @@ class GridCore:
         step_limit: what reaching ``max_steps`` is: ``"truncate"`` (default, Gymnasium's meaning)
             or ``"terminate"`` (the paper's code: the limit ends the episode as a termination, so
             trainers do not bootstrap there).
+        maze_options: a maze family's options (``Mazes``: size, pool_size, pool_seed, generator,
+            distinct), see :func:`crop_marl.env.registry.maze_family_spec`.
 
     Raises:
         ValueError: an unknown env, a bad option value (naming the option and what is allowed).
@@ -77,8 +88,14 @@ class GridCore:
         max_steps: int | None = None,
         random_start: bool = False,
         step_limit: str = "truncate",
+        maze_options: dict[str, Any] | None = None,
     ):
-        self.spec = env if isinstance(env, EnvSpec) else get_spec(str(env))
+        if isinstance(env, EnvSpec):
+            if maze_options:
+                raise ValueError(f"maze options {sorted(maze_options)} need a name, not a spec")
+            self.spec = env
+        else:
+            self.spec = get_spec(str(env), **(maze_options or {}))
         self.layouts = self.spec.layouts
         shape = self.layouts[0].shape
         capacity = len(_start_cells(self.layouts[0]))
@@ -95,6 +112,7 @@ class GridCore:
         self.observation: ObservationType = make_observation(observation).for_env(self.features)
         self.full_space: Box = full_space(shape)
         self.observation_space: Box = self.observation.space(self.full_space)
+        self.state_space: Box = _state_space(shape, self.n_agents)
         self.world = GridWorld(self.n_agents, self.max_steps, step_limit)
         self.step_limit = step_limit
         self.layout = self.layouts[0]
@@ -105,19 +123,20 @@ class GridCore:
         self._memo_base: NDArray[np.int8] | None = None
         self._memo: dict[tuple[int, int], NDArray[Any]] = {}
 
-    def reset(self, rng: np.random.Generator, options: dict[str, Any] | None = None) -> None:
-        """Draw a layout (from a pool) and start cells, and start a new episode.
+    def reset(
+        self, rng: np.random.Generator, options: dict[str, Any] | None = None
+    ) -> list[NDArray[Any]]:
+        """Draw a layout (from a pool) and start cells, start a new episode, and observe it.
 
         Options:
             layout_index: which layout of the pool (default: drawn from ``rng``).
             starts: (n_agents, 2) start cells, overriding the default and ``random_start``.
+
+        Returns:
+            Every agent's first observation, in agent order (drawn from ``rng`` in that order).
         """
         options = options or {}  # other keys are ignored, as PettingZoo's API test expects
-        if "layout_index" in options:
-            index = _check_int("layout_index", options["layout_index"], 0, len(self.layouts) - 1)
-        else:
-            index = int(rng.integers(len(self.layouts))) if len(self.layouts) > 1 else 0
-        self.layout = layout = self.layouts[index]
+        self.layout = layout = self._draw_layout(rng, options)
         if "starts" in options:
             starts = self._check_starts(layout, options["starts"])
         elif self.random_start:
@@ -126,6 +145,87 @@ class GridCore:
         else:
             starts = _starts(layout, self.n_agents)
         self.world.reset(layout, starts)
+        return [self.observe(i, rng) for i in range(self.n_agents)]
+
+    def step(
+        self,
+        actions: Sequence[int],
+        acting: Sequence[int],
+        rng: np.random.Generator,
+        observe_last: bool = True,
+    ) -> tuple[list[float], list[bool], bool, list[int], list[NDArray[Any]]]:
+        """One step of the episode: the joint action, then what each agent that acted sees.
+
+        The one step rule of every view and of evaluation: the engine applies the joint action;
+        an agent stops acting once it terminated or the step limit cut the episode; every agent
+        that acted is observed, in agent order (a stochastic observation draws from ``rng`` in
+        that order), also on the step that ended it (its last observation).
+
+        Args:
+            actions: one action per agent; entries of agents not acting are ignored.
+            acting: the agents acting in this step, in agent order.
+            rng: the episode's generator.
+            observe_last: observe the agents also when the episode has just ended (the views
+                return those last observations; evaluation does not need them).
+
+        Returns:
+            (rewards, terminated, truncated, still_acting, observations): per-agent rewards and
+            terminations, whether the step limit cut the episode, the agents of ``acting`` that
+            act next, and the observations of the agents of ``acting``, in that order (empty when
+            the episode ended and not ``observe_last``).
+        """
+        rewards, terminated, truncated = self.world.step(actions)
+        if self.n_agents == 1:  # the common case, without comprehensions (a view's hot path)
+            if terminated[0] or truncated:
+                seen = [self.observe(0, rng)] if observe_last else []
+                return rewards, terminated, truncated, [], seen
+            return rewards, terminated, truncated, _FIRST, [self.observe(0, rng)]
+        left = [i for i in acting if not (terminated[i] or truncated)]
+        seen = [self.observe(i, rng) for i in acting] if left or observe_last else []
+        return rewards, terminated, truncated, left, seen
+
+    def step_one(self, action: int, rng: np.random.Generator) -> tuple[float, bool, bool, Any]:
+        """:meth:`step` of a one-agent env, its results unpacked: (reward, terminated, truncated,
+        observation). The Gymnasium view's hot path."""
+        rewards, terminated, truncated = self.world.step((action,))
+        return rewards[0], terminated[0], truncated, self.observe(0, rng)
+
+    def _draw_layout(self, rng: np.random.Generator, options: dict[str, Any]) -> Layout:
+        fresh = self.spec.fresh
+        if fresh is not None:
+            if "layout_index" in options:
+                raise ValueError(
+                    f"layout_index: {self.spec.name} draws a fresh maze at every reset "
+                    "(pool_size=0), there is no pool to index"
+                )
+            self._memos.clear()  # every maze is new: the memo holds the current one only
+            return fresh.draw(rng)
+        if "layout_index" in options:
+            index = _check_int("layout_index", options["layout_index"], 0, len(self.layouts) - 1)
+        else:
+            index = int(rng.integers(len(self.layouts))) if len(self.layouts) > 1 else 0
+        return self.layouts[index]
+
+    def set_max_steps(self, max_steps: int) -> None:
+        """Change the step limit (what ``gymnasium.make``'s ``max_episode_steps`` does)."""
+        self.max_steps = self.world.max_steps = _check_int(
+            "max_steps", max_steps, 1, MAX_STEPS_LIMIT
+        )
+
+    def state(self) -> NDArray[np.int8]:
+        """The global state for centralised critics: (1 + n_agents, rows, cols) int8.
+
+        Plane 0 is the layout's static cell codes (0 Wall, 1 Field, 3 Goal, 4 Hole; no agents);
+        plane 1 + i is 1 on agent i's cell while it is on the grid and all 0 after it has left. So
+        the state shows every agent and which one is which, whatever the observation type.
+        """
+        world = self.world
+        state = np.zeros(self.state_space.shape, dtype=np.int8)
+        state[0] = world.base
+        for i, (r, c) in enumerate(world.positions):
+            if world.alive[i]:
+                state[1 + i, r, c] = 1
+        return state
 
     def _check_starts(self, layout: Layout, starts: Any) -> NDArray[np.int64]:
         arr = np.asarray(starts)
@@ -157,9 +257,10 @@ class GridCore:
         if world.single:  # the canvas already shows the agent as itself
             return self.observation.observe(world.canvas, world.positions[0], rng)
         view = world.view(i)
-        obs = self.observation.observe(view, world.positions[i], rng)
-        world.unview(i)
-        return obs
+        try:
+            return self.observation.observe(view, world.positions[i], rng)
+        finally:
+            world.unview(i)  # the canvas is shared by every agent's view
 
     def _switch_memo(self, base: NDArray[np.int8]) -> None:
         # keyed by id, holding the grid so its id stays taken; bounded by the pool's size

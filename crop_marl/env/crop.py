@@ -33,7 +33,7 @@ type from a name, a dict of parameters or a list (a composition).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from functools import lru_cache
 from typing import Any, ClassVar
 
@@ -41,13 +41,29 @@ import numpy as np
 from gymnasium.spaces import Box
 from numpy.typing import NDArray
 
-from .grid import AGENT, CODE_NAMES, CODES_BY_NAME, FIELD, GOAL, HOLE, MAX_CODE, MAX_SIDE, WALL
+from .grid import (
+    AGENT,
+    CODE_NAMES,
+    CODES_BY_NAME,
+    FIELD,
+    GOAL,
+    HOLE,
+    MAX_CODE,
+    MAX_SIDE,
+    MOVES,
+    WALL,
+)
 
 OBS_DTYPE = np.int8
 Pos = tuple[int, int]
-DEFAULT_MOVES: tuple[Pos, ...] = ((-1, 0), (0, 1), (1, 0), (0, -1))
 HOLEY_OBJECTS: tuple[int, ...] = (WALL, FIELD, GOAL, HOLE)
 OFFSET_BOUND = MAX_SIDE - 1
+MAX_RHO = MAX_SIDE - 1
+"""Largest Radius ρ: a (2ρ+1)-window then covers the largest layout from any of its cells."""
+MAX_ETA = MAX_SIDE * MAX_SIDE
+"""Largest Object η: the cells of the largest layout (more only repeats the farthest)."""
+MAX_MOVES = (2 * MAX_SIDE - 1) ** 2
+"""Most Action moves: every offset that can land inside the largest layout."""
 
 
 def full_space(shape: tuple[int, int]) -> Box:
@@ -83,7 +99,7 @@ def radius(full_obs: NDArray[Any], rho: Pos = (2, 2), pos: Pos | None = None) ->
 
 
 def action(
-    full_obs: NDArray[Any], moves: Sequence[Pos] = DEFAULT_MOVES, pos: Pos | None = None
+    full_obs: NDArray[Any], moves: Sequence[Pos] = MOVES, pos: Pos | None = None
 ) -> NDArray[np.int8]:
     """(len(moves),) the codes of the cells each move leads to; beyond the grid is Wall."""
     r, c = locate_agent(full_obs) if pos is None else pos
@@ -152,7 +168,8 @@ def object_offsets(
     codes = full_obs.ravel()[order]
     needles = _needles(tuple(objects)) if eta == 1 and codes.dtype.itemsize == 1 else None
     if needles is not None:
-        # bytes.find over the codes in nearest-first order: ~3x faster than a (types, cells) mask
+        # bytes.find over the codes in nearest-first order: faster than a (types, cells) mask
+        # (bench key obs_us.object)
         text = codes.tobytes()
         first = [text.find(needle) for needle in needles]
         out = offsets[first]  # a -1 (type absent) picks the last row: zeroed below
@@ -218,7 +235,7 @@ class Full(ObservationType):
         return np.array(full_obs, dtype=OBS_DTYPE)
 
 
-def _pair(name: str, value: Any) -> Pos:
+def _pair(name: str, value: Any, high: int) -> Pos:
     if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
         value = (value, value)
     if (
@@ -228,6 +245,11 @@ def _pair(name: str, value: Any) -> Pos:
         or min(value) < 0
     ):
         raise ValueError(f"{name} must be an integer >= 0 or a pair of them, got {value!r}")
+    if max(value) > high:
+        raise ValueError(
+            f"{name} must be at most {high} (that already covers the largest layout, "
+            f"{MAX_SIDE}x{MAX_SIDE}), got {value!r}"
+        )
     return int(value[0]), int(value[1])
 
 
@@ -237,10 +259,10 @@ class Radius(ObservationType):
 
     rho: Pos = (2, 2)
     name: ClassVar[str] = "radius"
-    params: ClassVar[dict[str, str]] = {"rho": "int >= 0 or (rows, cols), default 2"}
+    params: ClassVar[dict[str, str]] = {"rho": f"int in [0, {MAX_RHO}] or (rows, cols), default 2"}
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "rho", _pair("rho", self.rho))
+        object.__setattr__(self, "rho", _pair("rho", self.rho, MAX_RHO))
 
     def space(self, full: Box, agent: Any = None) -> Box:
         return Box(0, MAX_CODE, shape=(2 * self.rho[0] + 1, 2 * self.rho[1] + 1), dtype=OBS_DTYPE)
@@ -256,7 +278,7 @@ class Radius(ObservationType):
 class Action(ObservationType):
     """Action CROP: the codes of the cells the moves μ lead to (paper: the four moves)."""
 
-    moves: tuple[Pos, ...] = DEFAULT_MOVES
+    moves: tuple[Pos, ...] = MOVES
     name: ClassVar[str] = "action"
     params: ClassVar[dict[str, str]] = {"moves": "list of (drow, dcol) pairs, default the 4 moves"}
 
@@ -270,6 +292,11 @@ class Action(ObservationType):
                 ok = False
         if not ok:
             raise ValueError(f"moves must be a non-empty list of (drow, dcol) pairs, got {moves!r}")
+        if len(moves) > MAX_MOVES or max(max(abs(d) for d in m) for m in moves) > OFFSET_BOUND:
+            raise ValueError(
+                f"moves must be at most {MAX_MOVES:,} pairs with |drow|, |dcol| <= {OFFSET_BOUND}"
+                f" (what can land inside the largest layout), got {len(moves):,} pairs"
+            )
         object.__setattr__(self, "moves", moves)
 
     def space(self, full: Box, agent: Any = None) -> Box:
@@ -311,7 +338,7 @@ class Object(ObservationType):
     ties: str = "reading"
     name: ClassVar[str] = "object"
     params: ClassVar[dict[str, str]] = {
-        "eta": "int >= 1, default 1",
+        "eta": f"int in [1, {MAX_ETA}], default 1",
         "objects": "list of wall/field/goal/hole/other, default: all the env holds",
         "ties": f"order of equally near cells, one of {'/'.join(TIE_RULES)}, default reading",
     }
@@ -323,6 +350,11 @@ class Object(ObservationType):
             or self.eta < 1
         ):
             raise ValueError(f"eta must be an integer >= 1, got {self.eta!r}")
+        if self.eta > MAX_ETA:
+            raise ValueError(
+                f"eta must be at most {MAX_ETA} (the cells of the largest layout, "
+                f"{MAX_SIDE}x{MAX_SIDE}), got {self.eta!r}"
+            )
         if self.ties not in TIE_RULES:
             raise ValueError(f"ties must be one of {TIE_RULES}, got {self.ties!r}")
         if self.objects is not None:
@@ -508,3 +540,34 @@ def _parse_scalar(text: str) -> Any:
         return float(text)
     except ValueError:
         return text
+
+
+def observation_params(obs: ObservationType) -> dict[str, Any] | list[Any]:
+    """An observation type as JSON-ready data that :func:`make_observation` turns back into it.
+
+    ``{"type": name, <parameter>: value, ...}`` with every parameter (defaults included, Object's
+    types by name); a composition is the list of its parts. Runs record it (config.json) so that
+    reports read the parameters instead of parsing :meth:`ObservationType.describe`.
+
+    Example:
+        >>> observation_params(make_observation("object:eta=2").for_env(frozenset({0, 1, 3})))
+        {'type': 'object', 'eta': 2, 'objects': ['wall', 'field', 'goal']}
+    """
+    if isinstance(obs, Composed):
+        return [observation_params(p) for p in obs.parts]
+    params: dict[str, Any] = {"type": obs.name}
+    for f in fields(obs):  # type: ignore[arg-type]
+        value = getattr(obs, f.name)
+        if isinstance(obs, Object) and f.name == "objects" and value is not None:
+            value = [CODE_NAMES[c] for c in value]
+        params[f.name] = _plain(value)
+    return params
+
+
+def _plain(value: Any) -> Any:
+    """Tuples (and numpy scalars) as JSON holds them: lists and Python numbers."""
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value

@@ -19,6 +19,7 @@ Pools are pure functions of their arguments and cached, so every env copy in a p
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import lru_cache
 
 import numpy as np
@@ -29,17 +30,20 @@ from .grid import FIELD, GOAL, WALL, Layout
 GENERATORS = ("paper", "dfs", "wilson")
 
 
-def _check_size(size: int) -> None:
+def check_size(size: int) -> None:
+    """Raises ValueError unless ``size`` is an odd integer >= 5."""
     if not isinstance(size, int) or size < 5 or size % 2 == 0:
         raise ValueError(f"maze size must be an odd integer >= 5, got {size!r}")
 
 
+# This project's candidate order (up, right, down, left) and the paper's (left, right, up, down),
+# two cells away, as (row, col) steps.
+_DFS_STEPS = ((-2, 0), (0, 2), (2, 0), (0, -2))
+_PAPER_STEPS = ((0, -2), (0, 2), (-2, 0), (2, 0))
+
+
 def _cell_neighbours(r: int, c: int, n: int) -> list[tuple[int, int]]:
-    return [
-        (r + dr, c + dc)
-        for dr, dc in ((-2, 0), (0, 2), (2, 0), (0, -2))
-        if 0 < r + dr < n - 1 and 0 < c + dc < n - 1
-    ]
+    return [(r + dr, c + dc) for dr, dc in _DFS_STEPS if 0 < r + dr < n - 1 and 0 < c + dc < n - 1]
 
 
 def _finish(grid: NDArray[np.int8], name: str) -> Layout:
@@ -48,39 +52,16 @@ def _finish(grid: NDArray[np.int8], name: str) -> Layout:
     return Layout(grid, np.array([[n - 2, 1]], dtype=np.int64), name)
 
 
-def dfs_maze(size: int, rng: np.random.Generator, name: str = "maze") -> Layout:
-    """One maze carved by randomized depth-first search starting at the agent's cell."""
-    _check_size(size)
-    grid = np.full((size, size), WALL, dtype=np.int8)
-    start = (size - 2, 1)
-    grid[start] = FIELD
-    stack = [start]
-    while stack:
-        r, c = stack[-1]
-        options = [(nr, nc) for nr, nc in _cell_neighbours(r, c, size) if grid[nr, nc] == WALL]
-        if not options:
-            stack.pop()
-            continue
-        nr, nc = options[int(rng.integers(len(options)))]
-        grid[(r + nr) // 2, (c + nc) // 2] = FIELD
-        grid[nr, nc] = FIELD
-        stack.append((nr, nc))
-    return _finish(grid, name)
+def _carve(
+    size: int, steps: tuple[tuple[int, int], ...], pick: Callable[[list[int]], int]
+) -> NDArray[np.int8]:
+    """A randomized depth-first carve from the agent's cell (size−2, 1) on an all-wall grid.
 
-
-# The paper's candidate order: left, right, up, down, two cells away (row, col).
-_PAPER_STEPS = ((0, -2), (0, 2), (-2, 0), (2, 0))
-
-
-def paper_maze(size: int, rng: np.random.RandomState, name: str = "maze") -> Layout:
-    """One maze exactly as the paper's generator draws it from a legacy ``RandomState``.
-
-    From the agent's cell, list the unvisited cells two steps away in the order left, right, up,
-    down (inside the border), pick one with ``rng.choice`` over their indices 0–3, carve the wall
-    between and continue from there; step back when none is left. ``rng`` advances exactly as in
-    the authors' code, so successive calls continue their stream.
+    At each cell, the indices into ``steps`` of the unvisited cells two steps away (inside the
+    border) are listed in ``steps``' order and ``pick`` chooses one; the wall between is carved and
+    the search continues from there, stepping back when no candidate is left.
     """
-    _check_size(size)
+    check_size(size)
     grid = np.full((size, size), WALL, dtype=np.int8)
     start = (size - 2, 1)
     grid[start] = FIELD
@@ -89,22 +70,42 @@ def paper_maze(size: int, rng: np.random.RandomState, name: str = "maze") -> Lay
         r, c = stack[-1]
         candidates = [
             k
-            for k, (dr, dc) in enumerate(_PAPER_STEPS)
+            for k, (dr, dc) in enumerate(steps)
             if 0 < r + dr < size - 1 and 0 < c + dc < size - 1 and grid[r + dr, c + dc] == WALL
         ]
         if not candidates:
             stack.pop()
             continue
-        dr, dc = _PAPER_STEPS[int(rng.choice(candidates))]
+        dr, dc = steps[pick(candidates)]
         grid[r + dr // 2, c + dc // 2] = FIELD
         grid[r + dr, c + dc] = FIELD
         stack.append((r + dr, c + dc))
+    return grid
+
+
+def dfs_maze(size: int, rng: np.random.Generator, name: str = "maze") -> Layout:
+    """One maze carved by randomized depth-first search starting at the agent's cell."""
+    grid = _carve(size, _DFS_STEPS, lambda ks: ks[int(rng.integers(len(ks)))])
     return _finish(grid, name)
+
+
+def paper_maze(
+    size: int, rng: np.random.RandomState | np.random.Generator, name: str = "maze"
+) -> Layout:
+    """One maze exactly as the paper's generator draws it from a legacy ``RandomState``.
+
+    From the agent's cell, list the unvisited cells two steps away in the order left, right, up,
+    down (inside the border), pick one with ``rng.choice`` over their indices 0–3, carve the wall
+    between and continue from there; step back when none is left. ``rng`` advances exactly as in
+    the authors' code, so successive calls continue their stream. A ``numpy.random.Generator``
+    works too (its ``choice``: the same algorithm, other draws), for a fresh maze at each reset.
+    """
+    return _finish(_carve(size, _PAPER_STEPS, lambda ks: int(rng.choice(ks))), name)
 
 
 def wilson_maze(size: int, rng: np.random.Generator, name: str = "maze") -> Layout:
     """One maze drawn uniformly from all spanning trees of the cell grid (Wilson's algorithm)."""
-    _check_size(size)
+    check_size(size)
     grid = np.full((size, size), WALL, dtype=np.int8)
     cells = [(r, c) for r in range(1, size - 1, 2) for c in range(1, size - 1, 2)]
     in_tree = {(size - 2, 1)}
@@ -128,6 +129,17 @@ def wilson_maze(size: int, rng: np.random.Generator, name: str = "maze") -> Layo
 
 
 _MAKERS = {"paper": paper_maze, "dfs": dfs_maze, "wilson": wilson_maze}
+
+
+def make_maze(generator: str, size: int, rng: np.random.Generator, name: str = "maze") -> Layout:
+    """One maze from the named generator, drawn from ``rng`` (a fresh maze at a reset).
+
+    Raises:
+        ValueError: an unknown generator or a bad size.
+    """
+    if generator not in _MAKERS:
+        raise ValueError(f"generator must be one of {GENERATORS}, got {generator!r}")
+    return _MAKERS[generator](size, rng, name)
 
 
 @lru_cache(maxsize=32)
@@ -155,7 +167,7 @@ def maze_pool(
         ValueError: bad arguments, or ``distinct`` asks for more mazes than the generator can
             find in 1000 draws per maze wanted (a 5×5 maze has only 4 spanning trees).
     """
-    _check_size(size)
+    check_size(size)
     if generator not in _MAKERS:
         raise ValueError(f"generator must be one of {GENERATORS}, got {generator!r}")
     if not isinstance(count, int) or count < 1:

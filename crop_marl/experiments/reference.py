@@ -1,7 +1,7 @@
 """The paper authors' published learning curves, and how our runs compare with them.
 
-The curves are digitized from the authors' own plots (``crop_marl/authors_curves/``, see its
-README): the mean over their seeds for each method, on five panels. A panel is named as the
+The curves are digitized from the authors' own plots (``authors_curves/`` beside this module, see
+its README): the mean over their seeds for each method, on five panels. A panel is named as the
 reports name theirs: the training env's experiment and ``validation`` or an evaluating env's label.
 """
 

@@ -12,20 +12,31 @@
   ``--heatmap RUN_DIR ...`` draws the given runs instead, on their training and evaluating envs.
 - ``report.md`` — the claims C1-C8 (:mod:`crop_marl.experiments.claims`), a table per experiment,
   the methods' observation parameters, and IQM statistics when ``rliable`` is installed.
+
+A run that cannot be read (a corrupt config.json, metrics.csv or model.zip) is left out and named
+with the reason in the report's notes; the report goes on with the others. Models for heatmaps
+are loaded without unpickling (:meth:`crop_marl.rl.rundir.RunDir.load_model`); ``--trust-pickle``
+uses SB3's loader, which runs any code a crafted model.zip holds.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import re
+import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+# The CLI imports this module for every command and the rl layer imports torch, so
+# imports from crop_marl.rl stay inside the functions that train or load a model.
+from .. import __version__
+from ..env.registry import get_spec
 from .claims import ALL_METHODS, ClaimResult, check_all
 from .reference import Comparison, authors_curves, compare_final
 from .results import (
@@ -90,14 +101,44 @@ def eval_labels(methods: dict[str, list[RunData]]) -> list[str]:
     return labels
 
 
-def env_threshold(name: str) -> float:
-    """The registry's solved bar for an eval label (``Maze7``, ``HoleyGrid@4a``); NaN if unknown."""
-    from ..env.registry import get_spec
+def target_threshold(runs: Sequence[RunData], label: str) -> float:
+    """The solved bar of the env ``label`` as the runs recorded it (config.json's ``targets``)."""
+    for run in runs:
+        if label in run.targets:
+            return float(run.targets[label]["threshold"])
+    return env_threshold(label)
 
+
+def env_threshold(name: str) -> float:
+    """Fallback for runs written before config.json recorded its targets (a sweep in that format
+    may still be running): the registry's solved bar for an eval label (``Maze7``,
+    ``HoleyGrid@4a``) parsed back into its env; NaN if unknown."""
     try:
         return get_spec(name.split("@")[0]).threshold
     except (ValueError, OSError):
         return math.nan
+
+
+def observation_parts(run: RunData) -> list[dict[str, Any]]:
+    """The run's training observation as parameters, one dict per part (``{"type": ...}``)."""
+    params = run.observation_params
+    if params is None:
+        return _parts_from_description(run.observation)
+    return params if isinstance(params, list) else [params]
+
+
+def _parts_from_description(text: str) -> list[dict[str, Any]]:
+    """Fallback for runs written before config.json recorded ``observation_params`` (a sweep in
+    that format may still be running): each part's type, and Object's η, parsed back from the
+    ``describe()`` text (``radius(rho=2,2)+object(eta=2,objects=wall/goal)``)."""
+    parts: list[dict[str, Any]] = []
+    for piece in filter(None, text.split("+")):  # no part's description holds a '+'
+        part: dict[str, Any] = {"type": piece.split("(", 1)[0]}
+        eta = re.search(r"\beta=(\d+)", piece)
+        if eta:
+            part["eta"] = int(eta.group(1))
+        parts.append(part)
+    return parts
 
 
 # -- figures ------------------------------------------------------------------------------------
@@ -150,7 +191,7 @@ def plot_curves(experiment: str, methods: dict[str, list[RunData]], path: Path) 
             if len(curves) > 1:
                 ax.fill_between(grid, mean - half, mean + half, color=colours[m], alpha=0.18, lw=0)
         _draw_authors(ax, authors_curves(env, panel), names, colours, panel == VALIDATION)
-        threshold = runs[0].threshold if panel == VALIDATION else env_threshold(panel)
+        threshold = runs[0].threshold if panel == VALIDATION else target_threshold(runs, panel)
         if math.isfinite(threshold):
             ax.axhline(threshold, color="k", ls=":", lw=1)
             low, high = ax.get_ylim()
@@ -195,45 +236,61 @@ def _draw_authors(
 
 
 def heatmap_panels(
-    run: RunData, targets: str = "first"
+    run: RunData, targets: str = "first", trust_pickle: bool = False
 ) -> tuple[list[tuple[str, dict[str, Any], Any]], list[str]]:
     """Action-map panels of a finished run, and a note for each env it cannot act on.
 
     Args:
         targets: ``"first"`` — its first evaluating env; ``"all"`` — its training env and every
             evaluating env.
+        trust_pickle: load the model with SB3's unpickling loader (runs code in the file).
+
+    Raises:
+        FileNotFoundError, RunDirError: the run's model cannot be loaded (naming the file).
     """
-    from ..env.parallel_env import GridParallelEnv
     from ..rl.evaluate import sb3_policy
     from ..rl.heatmap import action_map
-    from ..rl.train import _check_space
-    from ..rl.train import load_run as load_model
+    from ..rl.rundir import RunDir
+    from ..rl.train import resolve_target
 
     assert run.run_dir is not None
-    config, model = load_model(run.run_dir)
-    envs: list[tuple[str, dict[str, Any]]] = []
-    if targets == "all":
-        envs.append((f"{config.env} (training)", config.env_options()))
+    config, model = RunDir(run.run_dir).load_model(trust_pickle=trust_pickle)
     chosen = config.targets() if targets == "all" else config.targets()[:1]
-    envs += [(t.label, config.target_options(t)) for t in chosen]
+    wanted: list[tuple[str, Any]] = [(t.label, t) for t in chosen]
+    if targets == "all":
+        wanted.insert(0, (f"{config.env} (training)", None))
     policy = sb3_policy(model)
     panels, notes = [], []
-    for name, options in envs:
-        space = GridParallelEnv(**options).core.observation_space
-        reason = _check_space(model.observation_space, space, name)
+    for name, wanted_target in wanted:
+        try:
+            target = resolve_target(config, wanted_target)
+        except ValueError as err:  # e.g. a layout file that is not where the run saw it
+            notes.append(f"{run.run_dir.name} not drawn on {name}: {err}")
+            continue
+        reason = target.unfit(model.observation_space)
         if reason:
             notes.append(f"{run.run_dir.name} not drawn on {name}: {reason}")
             continue
-        pool = GridParallelEnv(**options).core.spec.is_pool
-        title = f"{label(run.method)} s{run.seed} on {name}" + (" (layout 0)" if pool else "")
-        panels.append((title, options, action_map(policy, options, layout_index=0)))
+        title = f"{label(run.method)} s{run.seed} on {name}"
+        title += " (layout 0)" if target.is_pool else ""
+        panels.append((title, target.options, action_map(policy, target.options, layout_index=0)))
     return panels, notes
 
 
+UNREADABLE_MODEL = "no heatmap, the run cannot be read: "
+
+
+def _unreadable(err: BaseException) -> str:
+    from ..rl.rundir import fs_error_line
+
+    return fs_error_line(err) if isinstance(err, OSError) and err.filename else str(err)
+
+
 def experiment_heatmaps(
-    experiment: str, methods: dict[str, list[RunData]], path: Path
+    experiment: str, methods: dict[str, list[RunData]], path: Path, trust_pickle: bool = False
 ) -> tuple[Path | None, list[str]]:
-    """Full vs Radius (first finished seed of each) on the experiment's first evaluating env."""
+    """Full vs Radius (first finished seed of each whose model loads) on the experiment's first
+    evaluating env; a note names each run left out and why."""
     from ..rl.heatmap import save_action_maps
 
     panels, notes = [], []
@@ -242,9 +299,15 @@ def experiment_heatmaps(
         if not runs:
             notes.append(f"no finished {m} run in {experiment}: its heatmap is left out")
             continue
-        p, n = heatmap_panels(runs[0], "first")
-        panels += p
-        notes += n
+        for run in runs:
+            try:
+                p, n = heatmap_panels(run, "first", trust_pickle=trust_pickle)
+            except (OSError, ValueError) as err:
+                notes.append(f"{UNREADABLE_MODEL}{run.run_dir}: {_unreadable(err)}")
+                continue
+            panels += p
+            notes += n
+            break
     if not panels:
         return None, notes
     return save_action_maps(panels, path), notes
@@ -529,10 +592,11 @@ def methods_section(runs: list[RunData]) -> list[str]:
         rs = by_method[m]
         obs = sorted({r.observation for r in rs})
         text = f"- **{label(m)}** (`{m}`): {'; '.join(f'`{o}`' for o in obs)}"
-        etas = sorted({int(x) for o in obs for x in re.findall(r"object\(eta=(\d+)", o)})
+        parts = [p for r in rs for p in observation_parts(r)]
+        etas = sorted({int(p["eta"]) for p in parts if p["type"] == "object"})
         if etas:
             text += f" — Object η = {', '.join(map(str, etas))}"
-        if any(re.search(r"(^|\+)rad\(", o) for o in obs):
+        if any(p["type"] == "rad" for p in parts):
             aug = sorted({r.rad_eval_augment for r in rs})
             text += " — RAD evaluated on " + " and ".join(
                 "augmented observations (as the paper's code)" if a else "the plain grid"
@@ -666,8 +730,6 @@ def _rliable_figures(
 
 def _experiment_order(root: Path, names: list[str]) -> list[str]:
     """The sweep's spec order when ``root/spec.json`` is there, else alphabetical."""
-    import json
-
     spec = root / "spec.json"
     order: list[str] = []
     if spec.is_file():
@@ -680,8 +742,6 @@ def _experiment_order(root: Path, names: list[str]) -> list[str]:
 
 def _set_name(root: Path) -> str:
     """A sweep folder's name for tables: its spec's name, else the folder's."""
-    import json
-
     try:
         return str(json.loads((root / "spec.json").read_text())["name"])
     except (OSError, ValueError, KeyError, TypeError):
@@ -698,6 +758,8 @@ def build_report(
     heatmap_runs: Sequence[str | Path] | None = None,
     heatmaps: bool = True,
     claims: bool = True,
+    trust_pickle: bool = False,
+    on_note: Callable[[str], None] | None = None,
     compare: Sequence[str | Path] = (),
     analysis: str | Path | None = None,
     arms: bool = False,
@@ -708,17 +770,16 @@ def build_report(
     ``compare`` names other sweep folders (e.g. the same sweep under another protocol) whose claim
     verdicts stand beside this one's. ``analysis`` is a Markdown file written by a person (what
     the numbers mean), included after the claims as it is. ``arms`` adds one table per shared
-    panel with every experiment side by side (an ablation's arms).
+    panel with every experiment side by side (an ablation's arms). Runs that cannot be read, and
+    ``heatmap_runs`` that are not finished runs, are left out and named in the report's notes
+    (and passed to ``on_note``).
 
     Returns:
         The path of report.md.
 
     Raises:
-        FileNotFoundError: no run directories under ``root``, or a ``heatmap_runs`` entry that
-            is not a finished run.
+        FileNotFoundError: no run directories under ``root``.
     """
-    from .. import __version__
-
     root = Path(root)
     out = Path(out) if out is not None else root / "report"
     out.mkdir(parents=True, exist_ok=True)
@@ -800,7 +861,7 @@ def build_report(
             ]
         if heatmaps and not heatmap_runs:
             path, n = experiment_heatmaps(
-                experiment, methods, out / f"heatmaps_{_safe(experiment)}.png"
+                experiment, methods, out / f"heatmaps_{_safe(experiment)}.png", trust_pickle
             )
             notes += n
             if path is not None:
@@ -819,10 +880,14 @@ def build_report(
 
         md += ["## Action heatmaps", ""]
         for run_dir in heatmap_runs:
-            run = load_run(run_dir)
-            if not run.finished:
-                raise FileNotFoundError(f"{run_dir} is not a finished run (no 'done' marker)")
-            panels, n = heatmap_panels(run, "all")
+            try:
+                run = load_run(run_dir)
+                if not run.finished:
+                    raise FileNotFoundError(f"{run_dir} is not a finished run (no 'done' marker)")
+                panels, n = heatmap_panels(run, "all", trust_pickle=trust_pickle)
+            except (OSError, ValueError) as err:
+                notes.append(f"{UNREADABLE_MODEL}{run_dir}: {_unreadable(err)}")
+                continue
             notes += n
             if panels:
                 path = save_action_maps(panels, out / f"heatmap_{_safe(Path(run_dir).name)}.png")
@@ -852,9 +917,15 @@ def build_report(
         for r in not_done:
             why = f"failed: {r.error}" if r.error else "unfinished (no `done`; a sweep reruns it)"
             md.append(f"- `{r.experiment}/{r.run_dir.name if r.run_dir else r.method}`: {why}")
-        md += [f"- unreadable: {p}" for p in problems]
+        md += [f"- unreadable, left out: {p}" for p in problems]
         md += [f"- {n}" for n in notes]
         md.append("")
+    if on_note is not None:
+        for line in [f"unreadable, left out: {p}" for p in problems]:
+            on_note(line)
+        for line in notes:
+            if line.startswith(UNREADABLE_MODEL):
+                on_note(line)
     path = out / "report.md"
     path.write_text("\n".join(md), encoding="utf-8")
     return path
@@ -869,6 +940,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         heatmap_runs=args.heatmap,
         heatmaps=not args.no_heatmaps,
         claims=not args.no_claims,
+        trust_pickle=args.trust_pickle,
+        on_note=lambda line: print(f"crop-marl report: warning: {line}", file=sys.stderr),
         compare=args.compare or (),
         analysis=args.analysis,
         arms=args.arms,
@@ -908,6 +981,9 @@ def add_parser(subparsers: Any) -> None:
         action="store_true",
         help="leave out the paper's claims (for experiments that are not the paper's)",
     )
+    from ..rl.rundir import TRUST_PICKLE_HELP
+
+    p.add_argument("--trust-pickle", action="store_true", help=TRUST_PICKLE_HELP)
     p.add_argument(
         "--compare",
         action="append",

@@ -35,7 +35,6 @@ rollout and minibatch sizes, optimizer, threads); learning rates, clip ranges, l
 from __future__ import annotations
 
 import inspect
-import json
 import math
 import time
 from collections.abc import Sequence
@@ -48,6 +47,8 @@ import torch
 from numpy.typing import NDArray
 
 from . import schedules
+from .choices import AUTO_CUDA_RUNS, DEVICES
+from .rundir import RunBusy, RunDir, RunLock
 from .stacked import (
     A2CSettings,
     PPOSettings,
@@ -61,19 +62,16 @@ from .stacked import (
     ppo_update,
 )
 from .train import (
+    ALGORITHMS,
     ProtocolEval,
+    ResolvedTarget,
     RunConfig,
-    finish_run_dir,
-    is_finished,
-    start_run_dir,
-    write_atomic,
+    distribution_checks,
+    fast_torch_kwargs,
+    resolve_targets,
+    save_run,
+    write_run_config,
 )
-
-DEVICES = ("auto", "cpu", "cuda")
-AUTO_CUDA_RUNS = 16
-"""``device="auto"`` uses CUDA for batches of at least this many runs, when there is a GPU (a
-choice, not a measurement: this project's machines have no GPU; small batches stay on the CPU,
-where SB3's per-step policy calls also run)."""
 
 LOG_INTERVAL = {"ppo": 1, "a2c": 100}
 """SB3's ``learn()`` defaults (what :func:`crop_marl.rl.train.train` calls it with)."""
@@ -107,12 +105,6 @@ _DEFAULT_ONLY: dict[str, tuple[Any, ...]] = {
     "clip_range_vf": (None,),
     "target_kl": (None,),
 }
-
-
-def _algo_class(algo: str) -> type:
-    from stable_baselines3 import A2C, PPO
-
-    return {"ppo": PPO, "a2c": A2C}[algo]
 
 
 def _is_number(v: Any) -> bool:
@@ -157,7 +149,7 @@ def unsupported(config: RunConfig) -> str | None:
 
 def resolved_hyperparams(config: RunConfig) -> dict[str, Any]:
     """SB3's defaults for the algorithm, overridden by ``config.hyperparams``."""
-    params = inspect.signature(_algo_class(config.algo).__init__).parameters
+    params = inspect.signature(ALGORITHMS[config.algo].__init__).parameters
     defaults = {k: p.default for k, p in params.items() if p.default is not inspect.Parameter.empty}
     return {**defaults, **config.hyperparams}
 
@@ -195,7 +187,7 @@ class BatchRun:
     None: a run that writes nothing, as the bench trains)."""
 
     config: RunConfig
-    run_dir: Path | None
+    run_dir: RunDir | None
     model: Any
     venv: Any
     callback: Any
@@ -205,6 +197,7 @@ class BatchRun:
     iteration: int = 0
     summary: dict[str, Any] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    targets: list[ResolvedTarget] = field(default_factory=list)
 
     @property
     def total(self) -> int:
@@ -212,22 +205,27 @@ class BatchRun:
 
 
 def make_run(
-    config: RunConfig, run_dir: Path | None = None, trainer_info: dict[str, Any] | None = None
+    config: RunConfig, run_dir: RunDir | None = None, trainer_info: dict[str, Any] | None = None
 ) -> BatchRun:
     """Build a run as :func:`crop_marl.rl.train.train` would: its native vec env and SB3 model
-    (seeded: SB3's initial parameters; schedules resolved as there), the callback that sets
-    scheduled attributes; with a ``run_dir``, cleared and given its config.json, TensorBoard
-    logger and :class:`~crop_marl.rl.train.ProtocolEval`."""
+    (seeded: SB3's initial parameters; schedules and fast_torch's optimizer as there), the
+    callback that sets scheduled attributes; with a ``run_dir`` (whose lock the caller holds),
+    prepared and given its config.json, TensorBoard logger and
+    :class:`~crop_marl.rl.train.ProtocolEval`."""
     from stable_baselines3.common.callbacks import CallbackList
     from stable_baselines3.common.logger import configure
 
     from .vec import make_vec_env
 
+    targets: list[ResolvedTarget] = []
     if run_dir is not None:
-        start_run_dir(config, run_dir, trainer_info)
+        run_dir.prepare()
+        targets = resolve_targets(config)
+        write_run_config(run_dir, config, targets, trainer_info)
     venv = make_vec_env(config.env_options(), config.n_envs, config.seed, backend="native")
     kwargs, per_update = schedules.resolve(config.hyperparams, config.steps)
-    model = _algo_class(config.algo)(
+    kwargs = fast_torch_kwargs(config.algo, config.fast_torch, kwargs)  # model.zip's optimizer
+    model = ALGORITHMS[config.algo](
         "MlpPolicy", venv, seed=config.seed, device="cpu", verbose=0, **kwargs
     )
     callbacks: list[Any] = []
@@ -235,11 +233,13 @@ def make_run(
         callbacks.append(schedules.ScheduleCallback(per_update, config.steps))
     evaluator = None
     if run_dir is not None:
-        model.set_logger(configure(str(run_dir / "tb"), ["tensorboard"]))
-        evaluator = ProtocolEval(config, run_dir, model.observation_space)
+        model.set_logger(configure(str(run_dir.tb_dir), ["tensorboard"]))
+        evaluator = ProtocolEval(config, run_dir, model.observation_space, targets=targets)
         callbacks.append(evaluator)
     rng = np.random.default_rng(config.seed)
-    return BatchRun(config, run_dir, model, venv, CallbackList(callbacks), evaluator, rng)
+    run = BatchRun(config, run_dir, model, venv, CallbackList(callbacks), evaluator, rng)
+    run.targets = targets
+    return run
 
 
 def _check_model(model: Any, where: str) -> None:
@@ -311,6 +311,12 @@ class BatchTrainer:
             callback.on_training_start(locals(), globals())
         self.obs = np.stack([np.asarray(r.model._last_obs) for r in self.runs])
         self.episode_starts = np.ones((len(self.runs), self.slots), dtype=np.float32)
+        # fast_torch's other half (the first is the optimizer): the evaluations' action
+        # distributions skip their argument checks, as under SB3's learn()
+        with distribution_checks(not all(r.config.fast_torch for r in self.runs)):
+            self._loop()
+
+    def _loop(self) -> None:
         while self.runs:
             t0 = time.process_time()
             data = self._collect()
@@ -483,12 +489,13 @@ class BatchTrainer:
         lr = r.extra.get("lr", float(r.model.lr_schedule(1.0)))
         policy.optimizer.load_state_dict(self.optimizer.sb3_state(s, policy, lr))
         r.model._last_obs = self.obs[s].copy()
+        _close(r)
         if r.run_dir is not None:
             assert r.evaluator is not None  # make_run gives every run with a directory one
-            r.summary = finish_run_dir(r.config, r.run_dir, r.model, r.evaluator, wall)
+            r.summary = save_run(r.run_dir, r.config, r.model, r.evaluator, r.targets, wall)
         r.venv.close()
         if r.run_dir is not None:
-            write_atomic(r.run_dir / "done", time.strftime("%Y-%m-%dT%H:%M:%S\n"))
+            r.run_dir.mark_done()
 
     def _drop(self, ended: list[int]) -> list[int]:
         """Remove the runs ``ended`` from the batch; returns the indices kept."""
@@ -567,15 +574,23 @@ def train_batch(
     run_dirs: Sequence[str | Path],
     device: str = "auto",
     force: bool = False,
+    lock: bool = True,
 ) -> list[dict[str, Any]]:
     """Train ``configs`` (each into its ``run_dirs`` entry) together; return their summaries.
 
     Finished run directories are left alone (their summaries returned) unless ``force``;
-    unfinished ones are cleared and trained from scratch. Runs must share :func:`batch_key`.
+    unfinished ones are cleared of their run files and trained from scratch (a folder holding
+    anything else is refused, :meth:`crop_marl.rl.rundir.RunDir.prepare`). Runs must share
+    :func:`batch_key`.
+
+    Args:
+        lock: hold every run's lock while training (False: the caller holds them, as a sweep's
+            batch worker does).
 
     Raises:
         ValueError: a bad config, one the batched trainer does not support, or runs that cannot
             share a batch (naming the first that differs).
+        RunBusy: another process holds a run's lock (nothing is trained then).
     """
     if len(configs) != len(run_dirs):
         raise ValueError(f"{len(configs)} configs for {len(run_dirs)} run directories")
@@ -593,12 +608,32 @@ def train_batch(
                 f"{config.run_name} cannot share a batch with {configs[0].run_name}: "
                 f"(algo, obs size, slots, shared hyperparams, threads) {key} != {keys[0]}"
             )
-    paths = [Path(p) for p in run_dirs]
+    runs_dirs = [RunDir(p) for p in run_dirs]
+    held: list[RunLock] = []
+    try:
+        if lock:
+            for run in runs_dirs:
+                taken = run.lock()
+                if not taken.acquire():
+                    raise RunBusy(
+                        f"{run.path} is being written by another process (it holds "
+                        f"{run.lock_file}); wait for it to end or choose another --out"
+                    )
+                held.append(taken)
+        return _train_locked(configs, runs_dirs, device, force)
+    finally:
+        for taken in held:
+            taken.release()
+
+
+def _train_locked(
+    configs: Sequence[RunConfig], runs_dirs: list[RunDir], device: str, force: bool
+) -> list[dict[str, Any]]:
     summaries: list[dict[str, Any] | None] = [None] * len(configs)
     todo = []
-    for i, path in enumerate(paths):
-        if is_finished(path) and not force:
-            summaries[i] = json.loads((path / "summary.json").read_text())
+    for i, run in enumerate(runs_dirs):
+        if run.is_finished() and not force:
+            summaries[i] = run.read_summary()
         else:
             todo.append(i)
     if todo:
@@ -610,17 +645,30 @@ def train_batch(
             "vec": "native",
             "batch": [configs[i].run_name for i in todo],
         }
-        runs = [make_run(configs[i], paths[i], info) for i in todo]
-        BatchTrainer(runs, dev).train()
+        runs: list[BatchRun] = []
+        try:
+            for i in todo:
+                runs.append(make_run(configs[i], runs_dirs[i], info))
+            BatchTrainer(runs, dev).train()
+        finally:
+            for r in runs:  # metrics.csv and TensorBoard closed, also when training failed
+                _close(r)
         for i, r in zip(todo, runs, strict=True):
             summaries[i] = r.summary
     assert all(s is not None for s in summaries)
     return [s for s in summaries if s is not None]
 
 
+def _close(run: BatchRun) -> None:
+    """Close a run's metrics.csv and its TensorBoard writer (again is harmless)."""
+    if run.evaluator is not None:
+        run.evaluator.close()
+    if run.run_dir is not None:
+        run.model.logger.close()
+
+
 __all__ = [
     "AUTO_CUDA_RUNS",
-    "DEVICES",
     "BatchRun",
     "BatchTrainer",
     "make_run",

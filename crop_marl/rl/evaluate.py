@@ -19,18 +19,21 @@ tests/test_evaluate.py checks them against a plain loop over that API), about tw
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import torch
 from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
 from ..env.core import GridCore
-from ..env.engine import BLOCKED_BY_AGENT, FELL_IN_HOLE, REACHED_GOAL
+from ..env.engine import BLOCKED_BY_AGENT, FELL_IN_HOLE, REACHED_GOAL, GridWorld
 
 Policy = Callable[[NDArray[Any], bool], NDArray[np.int64]]
 """(batch of observations, deterministic) → (batch,) actions."""
+Recorder = Callable[[int, GridWorld], None]
+"""Called with (episode index, world) after each reset and each step, e.g. to make a video."""
 
 MAX_PARALLEL = 128
 
@@ -39,11 +42,10 @@ def sb3_policy(model: Any) -> Policy:
     """The greedy/sampled action function of an SB3 actor-critic model.
 
     The same actions, from the same torch draws, as ``model.predict`` on a batch, through the
-    policy's public ``get_distribution``: ``predict``'s per-call space checks and reshapes cost
-    ~35% of a 100-episode batch here. Making it puts the policy in evaluation mode.
+    policy's public ``get_distribution``: ``predict``'s per-call space checks and reshapes were a
+    large share of a 100-episode batch (bench key ``eval_seconds_per_evaluation.Mazes7``). Making
+    it puts the policy in evaluation mode.
     """
-    import torch
-
     policy = model.policy
     policy.set_training_mode(False)  # as predict() does; nothing trains while this is in use
     device = policy.device
@@ -74,7 +76,6 @@ class EvalResult:
     holes: NDArray[np.bool_]
     collisions: NDArray[np.int64]
     lengths: NDArray[np.int64]
-    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def mean_return(self) -> float:
@@ -119,6 +120,7 @@ def run_episodes(
     deterministic: bool,
     seed: int = 0,
     options: list[dict[str, Any]] | None = None,
+    record: Recorder | None = None,
 ) -> EvalResult:
     """Play ``episodes`` episodes of ``GridParallelEnv(**env_options)`` with ``policy``.
 
@@ -129,16 +131,16 @@ def run_episodes(
         deterministic: greedy actions (True) or sampled ones.
         seed: episode ``e`` resets with ``seed + e``.
         options: optional reset options per episode (e.g. start cells), ``len == episodes``.
+        record: sees every episode's world after its reset and after each of its steps
+            (:class:`crop_marl.rl.video.EpisodeRecorder`); it must not change the world.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if options is not None and len(options) != episodes:
         raise ValueError(f"options has {len(options)} entries for {episodes} episodes")
-    import torch  # SB3 samples actions from torch's global generator
-
-    with torch.random.fork_rng(devices=[]):
+    with torch.random.fork_rng(devices=[]):  # SB3 samples actions from torch's global generator
         torch.random.default_generator.manual_seed(seed)
-        return _play(policy, env_options, episodes, deterministic, seed, options)
+        return _play(policy, env_options, episodes, deterministic, seed, options, record)
 
 
 @dataclass
@@ -161,16 +163,15 @@ class _Episode:
 def _start(core: GridCore, e: int, seed: int, options: list[dict[str, Any]] | None) -> _Episode:
     """Reset ``core`` for episode ``e`` exactly as ``GridParallelEnv.reset(seed=seed + e)``."""
     rng, _ = seeding.np_random(seed + e)
-    core.reset(rng, None if options is None else options[e])
+    obs = core.reset(rng, None if options is None else options[e])
     n = core.n_agents
-    agents = list(range(n))
-    obs = [core.observe(i, rng) for i in agents]
-    return _Episode(e, core, rng, agents, obs, [0.0] * n, [False] * n, [False] * n)
+    return _Episode(e, core, rng, list(range(n)), obs, [0.0] * n, [False] * n, [False] * n)
 
 
 def _cores(env_options: dict[str, Any], count: int) -> list[GridCore]:
     """``count`` cores of the env, kept between evaluations: a reset rebuilds all of a core's
-    episode state, and building 100 of them cost ~7% of an evaluation."""
+    episode state, and building 100 of them is a cost every evaluation would pay again (bench key
+    ``eval_seconds_per_evaluation.Mazes7``)."""
     key = tuple((k, v if _hashable(v) else repr(v)) for k, v in sorted(env_options.items()))
     cores = _CORES.pop(key, [])
     core_options = {k: v for k, v in env_options.items() if k != "render_mode"}
@@ -200,6 +201,7 @@ def _play(
     deterministic: bool,
     seed: int,
     options: list[dict[str, Any]] | None,
+    record: Recorder | None = None,
 ) -> EvalResult:
     cores = _cores(env_options, min(episodes, MAX_PARALLEL))
     n_agents = cores[0].n_agents
@@ -211,20 +213,27 @@ def _play(
 
     running = [_start(core, e, seed, options) for e, core in enumerate(cores)]
     next_episode = len(running)
+    if record is not None:
+        for ep in running:
+            record(ep.index, ep.core.world)
     while running:
         batch = np.stack([o for ep in running for o in ep.obs])
         actions = policy(batch, deterministic).tolist()
         k = 0
         going_on, started = [], []  # the next batch: episodes going on, then those just begun
         for ep in running:
-            core, world, acting = ep.core, ep.core.world, ep.acting
+            core, acting = ep.core, ep.acting
             joint = [0] * n_agents
             for i in acting:
                 joint[i] = int(actions[k])
                 k += 1
-            rewards, terminated, truncated = world.step(joint)
+            rewards, terminated, _, left, seen = core.step(
+                joint, acting, ep.rng, observe_last=False
+            )
             ep.length += 1
-            events = world.events
+            if record is not None:
+                record(ep.index, core.world)
+            events = core.world.events
             for i in acting:
                 ep.returns[i] += rewards[i]
                 if terminated[i]:
@@ -232,12 +241,9 @@ def _play(
                     ep.holes[i] = events[i] == FELL_IN_HOLE
                 elif events[i] == BLOCKED_BY_AGENT:
                     ep.collisions += 1
-            left = [i for i in acting if not (terminated[i] or truncated)]
             if left:
-                # observe every agent that acted, as the env's step does: a stochastic
-                # observation (RAD) then draws from the generator in the same order
-                seen = {i: core.observe(i, ep.rng) for i in acting}
-                ep.acting, ep.obs = left, [seen[i] for i in left]
+                ep.acting = left
+                ep.obs = seen if len(left) == len(acting) else [seen[acting.index(i)] for i in left]
                 going_on.append(ep)
                 continue
             e = ep.index
@@ -245,6 +251,8 @@ def _play(
             collisions[e], lengths[e] = ep.collisions, ep.length
             if next_episode < episodes:
                 started.append(_start(core, next_episode, seed, options))
+                if record is not None:
+                    record(next_episode, core.world)
                 next_episode += 1
         running = going_on + started
     return EvalResult(returns, success, holes, collisions, lengths)

@@ -19,7 +19,8 @@ PettingZoo 1.27) gets something wrong; each has a test that fails without it (te
 
 ``make_vec_env(..., backend="native")`` gives the same vector env without supersuit
 (:class:`crop_marl.rl.fastvec.NativeVecEnv` under the same TeamMonitor): same slots, seeding,
-observations, rewards, dones and infos, at ~6x the step rate. supersuit stays the default and the
+observations, rewards, dones and infos, several times faster (bench keys ``vec.native`` and
+``vec.supersuit_path``). supersuit stays the default and the
 reference that the native backend is tested against (tests/test_fastvec.py).
 """
 
@@ -36,6 +37,9 @@ from stable_baselines3.common.vec_env import VecMonitor
 from supersuit.vector.sb3_vector_wrapper import SB3VecEnvWrapper
 
 from ..env.parallel_env import GridParallelEnv
+from .choices import VEC_BACKENDS as BACKENDS
+from .fastvec import NativeVecEnv
+from .seeding import ResetSeeds
 
 
 class KeepEndedAgents(BaseParallelWrapper):
@@ -69,31 +73,22 @@ class KeepEndedAgents(BaseParallelWrapper):
 class SeededSB3VecEnv(SB3VecEnvWrapper):
     """supersuit's SB3 adapter with working seeding and truncation.
 
-    - ``seed(s)`` is remembered and applied at the next reset, copy i getting ``s + i``. Without a
-      seed the first reset still gives each copy its own seed (drawn from OS entropy), because
-      copies cloned from one env would otherwise share its random state.
+    - ``seed(s)`` is remembered and applied at the next reset, copy i getting ``s + i``; without
+      one the first reset draws a seed from OS entropy (:class:`~crop_marl.rl.seeding.ResetSeeds`).
     - Every step sets ``info["TimeLimit.truncated"]`` for slots cut by the step limit (and not
       terminated), so SB3 bootstraps from ``info["terminal_observation"]``.
     """
 
     def __init__(self, venv: Any):
         super().__init__(venv)
-        self._next_seed: int | None = None
-        self._seeded_once = False
+        self._seeds = ResetSeeds(self.num_envs)
 
     def seed(self, seed: int | None = None) -> list[int | None]:
-        if seed is None:
-            seed = int(np.random.SeedSequence().generate_state(1)[0] >> 1)
-        self._next_seed = int(seed)
-        return [self._next_seed + i for i in range(self.num_envs)]
+        return self._seeds.seed(seed)
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
-        if seed is not None:
-            self.seed(seed)
-        elif not self._seeded_once and self._next_seed is None:
-            self.seed(None)
-        observations, self.reset_infos = self.venv.reset(seed=self._next_seed, options=options)
-        self._next_seed, self._seeded_once = None, True
+        base = self._seeds.take(seed)
+        observations, self.reset_infos = self.venv.reset(seed=base, options=options)
         return observations
 
     def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
@@ -157,11 +152,6 @@ class TeamMonitor(VecMonitor):
         return obs, rewards, dones, new_infos
 
 
-BACKENDS = ("supersuit", "native")
-"""``supersuit``: the reference stack above. ``native``: :class:`crop_marl.rl.fastvec.NativeVecEnv`,
-the same slots, seeding, dones and infos without supersuit, several times faster."""
-
-
 def make_vec_env(
     env_options: dict[str, Any],
     n_envs: int = 4,
@@ -169,6 +159,14 @@ def make_vec_env(
     backend: str = "supersuit",
 ) -> TeamMonitor:
     """The SB3 vector env of ``n_envs`` copies of ``GridParallelEnv(**env_options)``.
+
+    Public as ``crop_marl.make_vec_env``: PettingZoo's own SB3 recipe (supersuit's
+    ``pettingzoo_env_to_vec_env_v1`` + ``black_death_v3``) fails on these envs (see the module
+    docstring); this is the same stack with those faults fixed, or the native one. Every agent of
+    every copy is a slot, and all slots share one policy::
+
+        venv = crop_marl.make_vec_env({"env": "HoleyGrid_2a", "observation": "radius"}, 4, seed=0)
+        PPO("MlpPolicy", venv).learn(10_000)
 
     Args:
         env_options: keyword arguments of :class:`~crop_marl.env.parallel_env.GridParallelEnv`.
@@ -181,8 +179,6 @@ def make_vec_env(
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if backend == "native":
-        from .fastvec import NativeVecEnv
-
         native = NativeVecEnv(env_options, n_envs)
         if seed is not None:
             native.seed(seed)
