@@ -44,8 +44,14 @@ from typing import Any
 
 import numpy as np
 import torch
+from gymnasium.spaces import Box, Discrete
 from numpy.typing import NDArray
+from stable_baselines3.common.callbacks import CallbackList
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.torch_layers import FlattenExtractor
+from stable_baselines3.common.utils import explained_variance
 
+from ..env.core import GridCore
 from . import schedules
 from .choices import AUTO_CUDA_RUNS, DEVICES
 from .rundir import RunBusy, RunDir, RunLock
@@ -72,6 +78,7 @@ from .train import (
     save_run,
     write_run_config,
 )
+from .vec import make_vec_env
 
 LOG_INTERVAL = {"ppo": 1, "a2c": 100}
 """SB3's ``learn()`` defaults (what :func:`crop_marl.rl.train.train` calls it with)."""
@@ -156,8 +163,6 @@ def resolved_hyperparams(config: RunConfig) -> dict[str, Any]:
 
 def batch_key(config: RunConfig) -> tuple[Any, ...]:
     """What runs must share to train in one batch: equal keys can, others cannot."""
-    from ..env.core import GridCore
-
     core = GridCore(**config.env_options())
     hp = resolved_hyperparams(config)
     shared: tuple[Any, ...] = (hp["n_steps"], bool(hp["normalize_advantage"]))
@@ -212,11 +217,6 @@ def make_run(
     callback that sets scheduled attributes; with a ``run_dir`` (whose lock the caller holds),
     prepared and given its config.json, TensorBoard logger and
     :class:`~crop_marl.rl.train.ProtocolEval`."""
-    from stable_baselines3.common.callbacks import CallbackList
-    from stable_baselines3.common.logger import configure
-
-    from .vec import make_vec_env
-
     targets: list[ResolvedTarget] = []
     if run_dir is not None:
         run_dir.prepare()
@@ -243,9 +243,6 @@ def make_run(
 
 
 def _check_model(model: Any, where: str) -> None:
-    from gymnasium.spaces import Box, Discrete
-    from stable_baselines3.common.torch_layers import FlattenExtractor
-
     if not isinstance(model.action_space, Discrete):
         raise ValueError(f"{where}: the batched trainer needs a Discrete action space")
     if not isinstance(model.observation_space, Box):
@@ -291,9 +288,9 @@ class BatchTrainer:
         for s, r in enumerate(runs):
             self.stack.load_sb3(s, r.model.policy)
         self.optimizer = _optimizer_for(self.stack, first.policy.optimizer)
+        self.seconds = {"collect": 0.0, "update": 0.0}  # CPU time of rollouts and updates
         # per run (dim 0), set by train(): the last observations (S, slots, *obs_shape), whether
         # they start an episode (S, slots), the last step's dones (S, slots)
-        self.seconds = {"collect": 0.0, "update": 0.0}  # CPU time of rollouts and updates
         self.obs = np.zeros((0,), dtype=np.int8)
         self.episode_starts = np.zeros((0,), dtype=np.float32)
         self.dones = np.zeros((0,), dtype=bool)
@@ -564,8 +561,6 @@ def _sample(logits: torch.Tensor, uniforms: torch.Tensor) -> tuple[torch.Tensor,
 
 
 def _explained_variance(values: NDArray[np.float32], returns: NDArray[np.float32]) -> float:
-    from stable_baselines3.common.utils import explained_variance
-
     return float(explained_variance(values.reshape(-1), returns.reshape(-1)))
 
 
