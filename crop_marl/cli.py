@@ -113,11 +113,11 @@ def cmd_render(args: argparse.Namespace) -> int:
         random_start=args.random_start,
     )
     core = env.core
+    env.reset(seed=args.seed)  # --ansi draws the episode's world, also for a pool's mosaic
     if core.spec.is_pool and args.observation is None:
         count = min(args.count, len(core.layouts))
         image = mosaic([layout_rgb(layout) for layout in core.layouts[:count]], columns=5)
     else:
-        env.reset(seed=args.seed)
         image = (
             rgb_array(core.world)
             if args.observation is None

@@ -127,9 +127,10 @@ def test_envs_lists_the_registry(capsys: pytest.CaptureFixture[str]) -> None:
         ["HoleyGrid"],
         ["HoleyGrid", "--observation", "radius"],
         ["Mazes7"],
+        ["Mazes7", "--ansi"],  # a pool's mosaic with the drawn episode's maze as text
         ["HoleyGrid_2a", "--observation", "object", "--ansi"],
     ],
-    ids=["holey", "radius", "pool", "two-agents-object"],
+    ids=["holey", "radius", "pool", "pool-ansi", "two-agents-object"],
 )
 def test_render_writes_a_png(
     argv: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
