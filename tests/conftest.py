@@ -170,3 +170,13 @@ def bfs_actions(grid: np.ndarray, start: tuple[int, int]) -> list[int]:
 @pytest.fixture
 def room_spec() -> EnvSpec:
     return spec_from_text(ROOM, "room")
+
+
+PAPER_A2C = {
+    "learning_rate": {"schedule": "linear", "start": 5e-4, "end": 0.0},
+    "ent_coef": {"schedule": "linear", "start": 0.1, "end": 0.001, "steps": 495_000},
+    "vf_coef": 0.25,
+    "max_grad_norm": 40,
+    "rms_prop_eps": 0.1,
+}
+"""The paper's FO-A2C hyperparameters, as examples/specs/paper.toml gives them."""

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from conftest import PAPER_A2C
 from stable_baselines3 import A2C, PPO
 
 from crop_marl.rl.batched import batch_key, resolve_device, train_batch, unsupported
@@ -360,13 +361,7 @@ def test_terminate_step_limit_is_not_bootstrapped(tmp_path: Path, monkeypatch) -
 
 
 def test_a2c_schedules_are_applied_per_update(tmp_path: Path) -> None:
-    hyper = {
-        "learning_rate": {"schedule": "linear", "start": 5e-4, "end": 0.0},
-        "ent_coef": {"schedule": "linear", "start": 0.1, "end": 0.001, "steps": 495_000},
-        "vf_coef": 0.25,
-        "max_grad_norm": 40,
-        "rms_prop_eps": 0.1,
-    }
+    hyper = dict(PAPER_A2C)
     common = {"algo": "a2c", "steps": 1000, "eval_every": 1000, "hyperparams": hyper}
     assert unsupported(config(**common)) is None
     train_batch([config(**common)], [tmp_path / "b"], device="cpu")

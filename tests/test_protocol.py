@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import PAPER_A2C
 from stable_baselines3 import A2C
 
 from crop_marl import parallel_env
@@ -88,13 +89,7 @@ def test_bad_schedules_are_refused_naming_the_problem(
 
 
 def test_a2c_with_the_papers_schedules_updates_with_them(tmp_path: Path) -> None:
-    hyper = {
-        "learning_rate": {"schedule": "linear", "start": 5e-4, "end": 0.0},
-        "ent_coef": {"schedule": "linear", "start": 0.1, "end": 0.001, "steps": 495_000},
-        "vf_coef": 0.25,
-        "max_grad_norm": 40,
-        "rms_prop_eps": 0.1,
-    }
+    hyper = dict(PAPER_A2C)
     kwargs, per_update = resolve(hyper, 1000)
     assert kwargs["ent_coef"] == 0.1 and set(per_update) == {"ent_coef"}
     assert isinstance(per_update["ent_coef"], LinearSchedule)
@@ -186,6 +181,7 @@ def test_paper_spec_is_the_authors_protocol_and_modern_keeps_todays() -> None:
         if run.config.algo == "a2c":
             assert run.config.hyperparams["vf_coef"] == 0.25
             assert run.config.hyperparams["ent_coef"]["schedule"] == "linear"
+            assert run.config.hyperparams == PAPER_A2C
     for run in modern:
         assert run.config.step_limit == "truncate" and run.config.eval_timing == "after_update"
         assert run.config.hyperparams == {}
