@@ -439,3 +439,32 @@ def test_arms_put_every_experiment_side_by_side(sweep_dir, tmp_path):
         line for line in md.splitlines() if line.startswith("| Radius CROP | ") and "(2)" in line
     )
     assert row.count("goal ") == 2 and row.count("(2)") == 2
+
+
+def test_report_names_the_trainer_and_shares_a_batch_wall_time_among_its_runs(sweep_dir, tmp_path):
+    root = tmp_path / "runs"
+    shutil.copytree(sweep_dir, root)
+    radius = sorted((root / "HoleyGrid").glob("HoleyGrid__radius*"))
+    assert len(radius) == 2
+    for run_dir in radius:  # as the batched trainer writes them: one batch of both seeds
+        config_file, summary_file = run_dir / "config.json", run_dir / "summary.json"
+        data = json.loads(config_file.read_text())
+        data["config"]["trainer"] = "batched"
+        data["trainer"] = {"name": "batched", "device": "cpu", "batch": [p.name for p in radius]}
+        config_file.write_text(json.dumps(data))
+        summary = json.loads(summary_file.read_text())
+        summary["wall_seconds"] = 100.0
+        summary_file.write_text(json.dumps(summary))
+    runs = {r.method: r for r in load_runs(root)[0]}
+    assert (runs["radius-ppo"].trainer, runs["radius-ppo"].batch_size) == ("batched", 2)
+    assert runs["radius-ppo"].wall_per_run == 50.0
+    assert (runs["full-ppo"].trainer, runs["full-ppo"].batch_size) == ("sb3", 1)
+    md = build_report(root, tmp_path / "report", heatmaps=False).read_text()
+    assert (
+        "trained by the batched trainer (`--trainer batched`) (2 runs), SB3 (`learn()`) (2 runs)"
+        in md
+    )
+    row = next(line for line in md.splitlines() if line.startswith("| Radius CROP (`"))
+    assert row.rstrip(" |").endswith("| 50")  # 100 s of batch wall time over its 2 runs
+    only_sb3 = build_report(sweep_dir, tmp_path / "sb3", heatmaps=False).read_text()
+    assert "trained by SB3 (`learn()`)." in only_sb3

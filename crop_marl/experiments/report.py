@@ -361,7 +361,7 @@ def experiment_table(
         success = " / ".join(
             _pct([r.final(f"{x}/success") for r in runs]) for x in [VALIDATION, *labels]
         )
-        walls = [r.summary.get("wall_seconds", math.nan) for r in runs]
+        walls = [r.wall_per_run for r in runs]
         row = [f"{label(m)} (`{m}`)", seeds, _pm([r.final(ret(VALIDATION)) for r in runs])]
         row += [_pm([r.final(ret(x)) for r in runs]) for x in labels]
         row += [
@@ -578,8 +578,20 @@ def protocol_line(methods: dict[str, list[RunData]]) -> str:
         f"{cfg.get('n_envs', '?')} env copies; "
         f"evaluation every {cfg.get('eval_every', '?'):,} steps"
         + (f", {episodes} episodes" if episodes else " (each env's protocol)")
-        + "."
+        + f"; trained by {trainer_text(runs)}."
     )
+
+
+def trainer_text(runs: Sequence[RunData]) -> str:
+    """Which trainer made ``runs``: ``SB3 (`learn()`)``, ``the batched trainer (...)`` or both
+    with their counts, so a reader knows what each number came from."""
+    names = {"sb3": "SB3 (`learn()`)", "batched": "the batched trainer (`--trainer batched`)"}
+    counts: dict[str, int] = {}
+    for r in runs:
+        counts[r.trainer] = counts.get(r.trainer, 0) + 1
+    if len(counts) == 1:
+        return names.get(next(iter(counts)), next(iter(counts)))
+    return ", ".join(f"{names.get(t, t)} ({n} runs)" for t, n in sorted(counts.items()))
 
 
 def methods_section(runs: list[RunData]) -> list[str]:
@@ -838,7 +850,8 @@ def build_report(
             "",
             "Final returns: mean ± 95% t-interval over seeds. Steps to the threshold: median over "
             "seeds (— when at least half of them never reached it); *Reached*: seeds that did. "
-            "Success: share of evaluation episodes that reached a goal at the last evaluation.",
+            "Success: share of evaluation episodes that reached a goal at the last evaluation. "
+            "Wall: seconds per run (a batched run's batch time over the runs trained in it).",
             "",
             *experiment_table(methods, unfinished.get(experiment, {})),
             "",

@@ -135,6 +135,9 @@ class RunData:
         run_dir: where it was read from (None for synthetic data).
         error: the last line of its error.txt, if any.
         config: its saved RunConfig fields (n_envs, eval_every, hyperparams, ...).
+        trainer: what trained it: ``sb3`` or ``batched``.
+        batch_size: how many runs trained together in its process (1 under SB3); a batched run's
+            ``wall_seconds`` is its whole batch's, shared by them.
     """
 
     experiment: str
@@ -155,6 +158,13 @@ class RunData:
     run_dir: Path | None = None
     error: str | None = None
     config: dict[str, Any] = field(default_factory=dict)
+    trainer: str = "sb3"
+    batch_size: int = 1
+
+    @property
+    def wall_per_run(self) -> float:
+        """Seconds of wall time this run cost: its wall time over the runs it trained beside."""
+        return float(self.summary.get("wall_seconds", math.nan)) / self.batch_size
 
     @property
     def steps(self) -> NDArray[np.float64]:
@@ -264,6 +274,8 @@ def load_run(run_dir: str | Path, experiment: str | None = None) -> RunData:
             threshold = math.nan
     error = run.error_line()
     stop = config.get("stop")
+    trainer = data.get("trainer") if isinstance(data.get("trainer"), dict) else {}
+    batch = trainer.get("batch") if isinstance(trainer.get("batch"), list) else []
     return RunData(
         experiment=experiment or run_dir.parent.name,
         method=data.get("method", "?"),
@@ -283,6 +295,8 @@ def load_run(run_dir: str | Path, experiment: str | None = None) -> RunData:
         run_dir=run_dir,
         error=error,
         config=config,
+        trainer=str(trainer.get("name", config.get("trainer", "sb3"))),
+        batch_size=max(1, len(batch)),
     )
 
 
