@@ -63,7 +63,7 @@ def run_demo(out: Path, seed: int = 0, steps: int = 200_000) -> list[dict]:
     console.print(
         "The paper: all observations learn HoleyGrid, but only the CROPs keep reaching the goal "
         "once the holes move (Full Observation stays at or below -50). Measured here under the "
-        "authors' protocol (5 seeds so far): Full fails the shift in all 5, Radius keeps the goal "
-        "in 1, Action and Object in 4 (examples/reports/paper/report.md)."
+        "authors' protocol (8 seeds): Full fails the shift in all 8, Radius keeps the goal in 3, "
+        "Action in 8 and Object in 7 (examples/reports/paper/report.md)."
     )
     return [{"method": t, **s} for t, s, _ in rows]
