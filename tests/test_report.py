@@ -468,3 +468,17 @@ def test_report_names_the_trainer_and_shares_a_batch_wall_time_among_its_runs(sw
     assert row.rstrip(" |").endswith("| 50")  # 100 s of batch wall time over its 2 runs
     only_sb3 = build_report(sweep_dir, tmp_path / "sb3", heatmaps=False).read_text()
     assert "trained by SB3 (`learn()`)." in only_sb3
+
+
+def test_arms_tables_take_each_panel_with_the_experiments_that_have_it(sweep_dir, tmp_path):
+    root = tmp_path / "runs"
+    for arm in ("a", "b", "c"):
+        shutil.copytree(sweep_dir / "HoleyGrid", root / arm)
+    for metrics in (root / "c").glob("*/metrics.csv"):  # arm c evaluated elsewhere
+        metrics.write_text(metrics.read_text().replace("HoleyGridShift/", "Elsewhere/"))
+    md = build_report(root, tmp_path / "report", heatmaps=False, claims=False, arms=True)
+    side = md.read_text().split("## The experiments side by side")[1].split("\n## ")[0]
+    validation, shift = side.split("**HoleyGridShift**")[0], side.split("**HoleyGridShift**")[1]
+    assert "| Method | a | b | c |" in validation  # every arm has a Validation
+    assert "| Method | a | b |" in shift.split("**")[0] and "| c |" not in shift.split("**")[0]
+    assert "**Elsewhere**" not in side  # one experiment alone has nothing to set beside

@@ -407,16 +407,16 @@ SUCCESS_INTRO = (
 
 
 def arms_section(grouped: dict[str, dict[str, list[RunData]]], order: list[str]) -> list[str]:
-    """One table per panel that every experiment has (Validation and the shared evaluating envs):
-    each method's final return in each experiment — the arms of an ablation side by side."""
+    """One table per panel that two or more experiments share (Validation, and each evaluating
+    env with the experiments evaluated on it): each method's final return in each experiment —
+    the arms of an ablation side by side."""
     experiments = [e for e in order if e in grouped]
     if len(experiments) < 2:
         return []
-    shared = [
-        x
-        for x in eval_labels(grouped[experiments[0]])
-        if all(x in eval_labels(grouped[e]) for e in experiments[1:])
-    ]
+    panels: dict[str, list[str]] = {VALIDATION: experiments}
+    for e in experiments:
+        for x in eval_labels(grouped[e]):
+            panels.setdefault(x, []).append(e)
     methods = order_methods(sorted({m for e in experiments for m in grouped[e]}))
     lines = [
         "## The experiments side by side",
@@ -425,13 +425,17 @@ def arms_section(grouped: dict[str, dict[str, list[RunData]]], order: list[str])
         "reached the goal at the last evaluation with their exact 95% interval.",
         "",
     ]
-    for panel in [VALIDATION, *shared]:
+    for panel, arms in panels.items():
+        if len(arms) < 2:
+            continue
         title = "Validation (each experiment's training env)" if panel == VALIDATION else panel
-        lines += [f"**{title}**", "", "| Method | " + " | ".join(experiments) + " |"]
-        lines.append("|---|" + "---|" * len(experiments))
+        lines += [f"**{title}**", "", "| Method | " + " | ".join(arms) + " |"]
+        lines.append("|---|" + "---|" * len(arms))
         for m in methods:
+            if not any(grouped[e].get(m) for e in arms):
+                continue
             cells = []
-            for e in experiments:
+            for e in arms:
                 runs = [r for r in grouped[e].get(m, []) if r.has(ret(panel))]
                 if not runs:
                     cells.append("—")
