@@ -218,8 +218,12 @@ def test_ablation_specs_hold_every_arm_with_the_seeds_the_issue_asks_for() -> No
     assert count("step_limit") == dict.fromkeys(
         ["Mazes7-terminate", "Mazes7-truncate", "Mazes11-terminate", "Mazes11-truncate"], 40
     )
-    # (c) three tie rules on HoleyGrid and Mazes7; (d) both pools, every method
-    assert set(count("object_ties").values()) == {8} and len(count("object_ties")) == 6
+    # (c) three tie rules on HoleyGrid, Mazes7 and Mazes11; (d) both pools, every method
+    assert count("object_ties") == {
+        f"{env}-{rule}": 8
+        for env in ("HoleyGrid", "Mazes7", "Mazes11")
+        for rule in ("reading", "reverse", "numpy")
+    }
     assert count("pool_diversity") == {"Mazes7": 48, "DistinctMazes7": 48}
 
 
