@@ -384,6 +384,10 @@ def test_compare_final_says_whether_the_authors_value_is_inside_our_interval():
     # a zero-width interval still holds the authors' value within the ±0.5 of reading their plot
     assert compare_final("Mazes7", "validation", {"full-ppo": [38.6, 38.6]})[0].inside
     assert not compare_final("Mazes7", "validation", {"full-ppo": [38.8, 38.8]})[0].inside
+    # their Mazes7 lines end at 200k: a 200k budget is compared, a 150k one is not
+    values = {"full-ppo": [37.0, 39.0]}
+    assert len(compare_final("Mazes7", "validation", values, budget=200_000)) == 1
+    assert compare_final("Mazes7", "validation", values, budget=150_000) == []
 
 
 def test_report_compares_with_the_authors_and_another_protocol(sweep_dir, tmp_path):

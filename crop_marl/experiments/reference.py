@@ -116,16 +116,28 @@ class Comparison:
         )
 
 
-def compare_final(env: str, panel: str, finals: dict[str, list[float]]) -> list[Comparison]:
+BUDGET_TOLERANCE = 8192
+"""How far (steps) a fixed budget may be from where the authors' line ends for their final value to
+be ours to compare with: one evaluation interval."""
+
+
+def compare_final(
+    env: str, panel: str, finals: dict[str, list[float]], budget: int | None = None
+) -> list[Comparison]:
     """One :class:`Comparison` per method that both the authors and ``finals`` have.
 
     Args:
         finals: method → our seeds' final values on the panel.
+        budget: our runs' fixed step budget; a curve of the authors' that ends elsewhere (their
+            Mazes7 at 200k, ours at 150k) is not compared. None: runs that stop early, compared
+            with where the authors' stopped.
     """
     out = []
     for method, curve in authors_curves(env, panel).items():
         values = [v for v in finals.get(method, []) if not math.isnan(v)]
         if not values:
+            continue
+        if budget is not None and abs(curve.steps[-1] - budget) > BUDGET_TOLERANCE:
             continue
         mean, half = mean_ci(values)
         out.append(

@@ -459,10 +459,13 @@ def authors_table(
     """Markdown rows comparing the authors' final values with ours, and the comparisons; empty
     when the authors published no curve of this experiment."""
     comparisons: list[Comparison] = []
+    runs = [r for rs in methods.values() for r in rs]
+    stops = any(r.stop is not None for r in runs)
+    budget = None if stops else max(r.budget for r in runs)
     for panel in [VALIDATION, *eval_labels(methods)]:
         key = ret(panel)
         finals = {m: [r.final(key) for r in rs if r.has(key)] for m, rs in methods.items()}
-        found = compare_final(env, panel, finals)
+        found = compare_final(env, panel, finals, budget)
         rank = {m: i for i, m in enumerate(order_methods([c.method for c in found]))}
         comparisons += sorted(found, key=lambda c: rank[c.method])
     if not comparisons:
