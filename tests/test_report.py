@@ -391,16 +391,21 @@ def test_compare_final_says_whether_the_authors_value_is_inside_our_interval():
 
 
 def test_report_compares_with_the_authors_and_another_protocol(sweep_dir, tmp_path):
-    other = tmp_path / "other"
+    other, same_spec = tmp_path / "paper_modern", tmp_path / "paper_sb3"
     shutil.copytree(sweep_dir, other)
+    shutil.copytree(sweep_dir, same_spec)
     (other / "spec.json").write_text(json.dumps({"name": "paper_modern"}))
+    (same_spec / "spec.json").write_text(json.dumps({"name": "paper"}))
     analysis = tmp_path / "analysis.md"
     analysis.write_text("## Analysis\n\nWhat the numbers mean.\n")
     out = tmp_path / "report"
     args = ["report", str(sweep_dir), "--out", str(out), "--no-heatmaps"]
-    assert main([*args, "--compare", str(other), "--analysis", str(analysis)]) == 0
+    compare = ["--compare", str(other), "--compare", str(same_spec)]
+    assert main([*args, *compare, "--analysis", str(analysis)]) == 0
     md = (out / "report.md").read_text()
     assert "| Measured (paper_modern) | Verdict (paper_modern) |" in md
+    # the same spec swept again (another trainer) is told apart by its folder
+    assert "| Measured (paper_sb3 (spec paper)) | Verdict (paper_sb3 (spec paper)) |" in md
     assert "## Analysis\n\nWhat the numbers mean." in md
     # the authors' HoleyGrid (Train) curves: FO and Radius compared, with a verdict each
     assert "## Against the authors' published curves" in md

@@ -760,11 +760,13 @@ def _experiment_order(root: Path, names: list[str]) -> list[str]:
 
 
 def _set_name(root: Path) -> str:
-    """A sweep folder's name for tables: its spec's name, else the folder's."""
+    """A sweep folder's name for tables: the folder's, with its spec's name when that differs
+    (the same spec swept twice, e.g. by two trainers, must not share a column title)."""
     try:
-        return str(json.loads((root / "spec.json").read_text())["name"])
+        spec = str(json.loads((root / "spec.json").read_text())["name"])
     except (OSError, ValueError, KeyError, TypeError):
         return root.name
+    return root.name if spec == root.name else f"{root.name} (spec {spec})"
 
 
 def _safe(name: str) -> str:
