@@ -27,6 +27,7 @@ import math
 import re
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -593,11 +594,10 @@ def trainer_text(runs: Sequence[RunData]) -> str:
     """Which trainer made ``runs``: ``SB3 (`learn()`)``, ``the batched trainer (...)`` or both
     with their counts, so a reader knows what each number came from."""
     names = {"sb3": "SB3 (`learn()`)", "batched": "the batched trainer (`--trainer batched`)"}
-    counts: dict[str, int] = {}
-    for r in runs:
-        counts[r.trainer] = counts.get(r.trainer, 0) + 1
+    counts = Counter(r.trainer for r in runs)
     if len(counts) == 1:
-        return names.get(next(iter(counts)), next(iter(counts)))
+        (trainer,) = counts
+        return names.get(trainer, trainer)
     return ", ".join(f"{names.get(t, t)} ({n} runs)" for t, n in sorted(counts.items()))
 
 
