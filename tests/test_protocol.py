@@ -161,7 +161,7 @@ def test_object_tie_rules_pick_different_equally_near_cells() -> None:
     assert reading.tolist() == [[0, -1]] and reverse.tolist() == [[0, 1]]
     # nearest first still holds under every rule
     grid[2, 3] = FIELD
-    for ties in ("reading", "reverse", "numpy"):
+    for ties in ("reading", "reverse", "authors", "numpy"):
         assert object_offsets(grid, (GOAL,), 1, (2, 2), ties).tolist() == [[0, -1]]
     with pytest.raises(ValueError, match="ties must be one of"):
         Object(ties="random")
@@ -178,6 +178,8 @@ def test_paper_spec_is_the_authors_protocol_and_modern_keeps_todays() -> None:
     for run in paper:
         assert run.config.step_limit == "terminate"
         assert run.config.eval_timing == "before_update"
+        if isinstance(run.config.observation, dict) and run.config.observation["type"] == "object":
+            assert run.config.observation["ties"] == "authors"  # the authors' tie order
         if run.config.algo == "a2c":
             assert run.config.hyperparams["vf_coef"] == 0.25
             assert run.config.hyperparams["ent_coef"]["schedule"] == "linear"
@@ -218,13 +220,20 @@ def test_ablation_specs_hold_every_arm_with_the_seeds_the_issue_asks_for() -> No
     assert count("step_limit") == dict.fromkeys(
         ["Mazes7-terminate", "Mazes7-truncate", "Mazes11-terminate", "Mazes11-truncate"], 40
     )
-    # (c) three tie rules on HoleyGrid, Mazes7 and Mazes11; (d) both pools, every method
+    # (c) four tie rules on HoleyGrid, Mazes7 and Mazes11; (d) both pools, every method
     assert count("object_ties") == {
         f"{env}-{rule}": 8
         for env in ("HoleyGrid", "Mazes7", "Mazes11")
-        for rule in ("reading", "reverse", "numpy")
+        for rule in ("reading", "reverse", "numpy", "authors")
     }
     assert count("pool_diversity") == {"Mazes7": 48, "DistinctMazes7": 48}
+    # (e) Object's eta 1 and 2 on the three maze benchmarks, the authors' tie order
+    assert count("object_eta") == {
+        f"{env}-eta{eta}": 8 for env in ("Mazes7", "Maze11", "Mazes11") for eta in (1, 2)
+    }
+    for run in load_spec(SPECS / "ablation_object_eta.toml").runs():
+        assert run.config.observation["ties"] == "authors"
+        assert run.config.observation["eta"] == int(run.experiment[-1])
 
 
 def test_experiment_seeds_override_the_spec_and_runs_stay_seed_major(tmp_path: Path) -> None:

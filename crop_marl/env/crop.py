@@ -53,6 +53,7 @@ from .grid import (
     MOVES,
     WALL,
 )
+from .legacy_argsort import legacy_argsort
 
 OBS_DTYPE = np.int8
 Pos = tuple[int, int]
@@ -113,10 +114,16 @@ def action(
     )
 
 
-TIE_RULES = ("reading", "reverse", "numpy")
-"""How Object orders cells at equal distance: reading order (row by row, the default), reverse
-reading order, or whatever numpy's default (unstable) ``argsort`` gives over reading order — what
-the paper's code does, which depends on numpy's sort implementation."""
+TIE_RULES = ("reading", "reverse", "authors", "numpy")
+"""How Object orders cells at equal distance:
+
+- ``reading``: row by row (the default); ``reverse``: the other way round;
+- ``authors``: the paper code's order — each type's cells listed in reading order and sorted by
+  squared distance with numpy ≤ 1.24's unstable argsort (:mod:`.legacy_argsort`), the same on
+  every machine;
+- ``numpy``: the *installed* numpy's default argsort over all cells in reading order, which since
+  numpy 1.25 depends on the CPU; kept for the runs made with it.
+"""
 
 
 @lru_cache(maxsize=1024)  # one entry per (shape, cell, rule): ~100 KB each at 101x101
@@ -142,6 +149,23 @@ def _nearest_first(
     return order, offsets
 
 
+@lru_cache(maxsize=1 << 14)  # one entry per state seen: Mazes11 holds ~100 x 48
+def _authors_offsets(
+    canvas: bytes, shape: tuple[int, int], pos: Pos, objects: tuple[int, ...], eta: int
+) -> NDArray[np.int8]:
+    """Object's offsets with the paper code's tie order (``ties="authors"``), for one state."""
+    grid = np.frombuffer(canvas, dtype=OBS_DTYPE).reshape(shape)
+    out = np.zeros((len(objects) * eta, 2), dtype=OBS_DTYPE)
+    for k, code in enumerate(objects):
+        cells = np.argwhere(grid == code)  # reading order, as the paper code's np.where
+        if len(cells):
+            offsets = cells - np.asarray(pos)
+            nearest = legacy_argsort((offsets**2).sum(axis=1).tolist())[:eta]
+            out[k * eta : (k + 1) * eta] = offsets[np.resize(nearest, eta)]
+    out.setflags(write=False)
+    return out
+
+
 @lru_cache(maxsize=256)
 def _needles(objects: tuple[Any, ...]) -> tuple[bytes, ...] | None:
     """Each type as the byte it is in a one-byte-per-cell array, when all are in 0..127."""
@@ -164,6 +188,9 @@ def object_offsets(
     repeat; with none at all its rows are (0, 0).
     """
     pos = locate_agent(full_obs) if pos is None else pos
+    if ties == "authors":
+        key = (full_obs.astype(OBS_DTYPE, copy=False).tobytes(), full_obs.shape, pos)
+        return _authors_offsets(*key, tuple(objects), eta).copy()
     order, offsets = _nearest_first(full_obs.shape, pos, ties)
     codes = full_obs.ravel()[order]
     needles = _needles(tuple(objects)) if eta == 1 and codes.dtype.itemsize == 1 else None
