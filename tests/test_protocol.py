@@ -175,11 +175,15 @@ def test_paper_spec_is_the_authors_protocol_and_modern_keeps_todays() -> None:
     paper = load_spec(SPECS / "paper.toml").runs()
     modern = load_spec(SPECS / "paper_modern.toml").runs()
     assert len(paper) == len(modern) == 176
+    objects = 0
     for run in paper:
         assert run.config.step_limit == "terminate"
         assert run.config.eval_timing == "before_update"
         if isinstance(run.config.observation, dict) and run.config.observation["type"] == "object":
             assert run.config.observation["ties"] == "authors"  # the authors' tie order
+            # the paper's text: eta = 1 on the holey grids, eta = 2 in every maze
+            assert run.config.observation["eta"] == (1 if run.experiment == "HoleyGrid" else 2)
+            objects += 1
         if run.config.algo == "a2c":
             assert run.config.hyperparams["vf_coef"] == 0.25
             assert run.config.hyperparams["ent_coef"]["schedule"] == "linear"
@@ -187,6 +191,7 @@ def test_paper_spec_is_the_authors_protocol_and_modern_keeps_todays() -> None:
     for run in modern:
         assert run.config.step_limit == "truncate" and run.config.eval_timing == "after_update"
         assert run.config.hyperparams == {}
+    assert objects == 4 * 8
     keys = [r.key for r in paper]
     assert keys == [r.key for r in modern]
 
