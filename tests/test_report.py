@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import re
 import shutil
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,13 @@ import numpy as np
 import pytest
 
 from crop_marl.cli import main
-from crop_marl.experiments.reference import PANEL_FILES, authors_curves, compare_final
+from crop_marl.experiments.reference import (
+    PANEL_FILES,
+    Curve,
+    authors_curves,
+    compare_final,
+    curve_gap,
+)
 from crop_marl.experiments.report import (
     build_report,
     methods_section,
@@ -390,6 +397,24 @@ def test_compare_final_says_whether_the_authors_value_is_inside_our_interval():
     assert compare_final("Mazes7", "validation", values, budget=150_000) == []
 
 
+def test_curve_gap_compares_our_held_mean_with_their_read_points():
+    theirs = Curve(
+        steps=np.array([0.0, 8192, 16384, 24576, 32768]),
+        returns=np.array([-100.0, -50, 0, 10, 20]),
+        interpolated=np.array([False, False, True, False, False]),
+    )
+    # ours every 8192 steps to 24576: 2 above theirs at 0 and 8192, 4 below at 24576; their
+    # interpolated point (16384) and the one past our last step (32768) do not count
+    steps = np.array([0.0, 8192, 16384, 24576])
+    assert curve_gap(theirs, steps, np.array([-98.0, -48, 99, 6])) == pytest.approx(8 / 3)
+    # between our evaluations ours holds its last value: at 8192 it is still 0's -98
+    assert curve_gap(theirs, np.array([0.0, 24576]), np.array([-98.0, 6])) == pytest.approx(
+        (2 + 48 + 4) / 3
+    )
+    assert math.isnan(curve_gap(theirs, np.zeros(0), np.zeros(0)))
+    assert math.isnan(curve_gap(theirs, np.array([40000.0]), np.array([1.0])))  # after theirs
+
+
 def test_report_compares_with_the_authors_and_another_protocol(sweep_dir, tmp_path):
     other, same_spec = tmp_path / "paper_modern", tmp_path / "paper_sb3"
     shutil.copytree(sweep_dir, other)
@@ -410,7 +435,9 @@ def test_report_compares_with_the_authors_and_another_protocol(sweep_dir, tmp_pa
     # the authors' HoleyGrid (Train) curves: FO and Radius compared, with a verdict each
     assert "## Against the authors' published curves" in md
     rows = [line for line in md.splitlines() if line.startswith("| Validation on HoleyGrid |")]
-    assert len(rows) == 2 and all(row.endswith(("| yes |", "| **no** |")) for row in rows)
+    # ... and the distance of our mean curve from theirs over the steps both have
+    assert len(rows) == 2
+    assert all(re.search(r"\| (yes|\*\*no\*\*) \| \d+\.\d \|$", row) for row in rows), rows
     assert "of 2** final values" in md
     # exact binomial intervals of the seeds that reached the goal
     assert "Clopper–Pearson" in md

@@ -97,6 +97,7 @@ class Comparison:
         authors: the authors' final value.
         mean, half: our mean over seeds and the half-width of its 95% t-interval.
         n: our seeds.
+        gap: :func:`curve_gap` of our mean curve against theirs (NaN when not measured).
     """
 
     env: str
@@ -106,6 +107,7 @@ class Comparison:
     mean: float
     half: float
     n: int
+    gap: float = math.nan
 
     @property
     def inside(self) -> bool:
@@ -144,3 +146,24 @@ def compare_final(
             Comparison(env, panel, method, curve.final, float(mean), float(half), len(values))
         )
     return out
+
+
+def curve_gap(curve: Curve, steps: NDArray[np.float64], mean: NDArray[np.float64]) -> float:
+    """Mean |ours − theirs| over the authors' points that were read, not interpolated, within our
+    steps: how closely our mean curve follows theirs through training, not only at its end.
+
+    Args:
+        curve: the authors' curve.
+        steps, mean: (k,) our evaluation steps, increasing, and our mean over seeds at each; at
+            one of their steps ours is our last value at or before it.
+    Returns:
+        The mean absolute difference in return; NaN when no read point of theirs is in range.
+    """
+    if not len(steps):
+        return math.nan
+    read = ~curve.interpolated & (curve.steps >= steps[0]) & (curve.steps <= steps[-1])
+    ours = mean[np.searchsorted(steps, curve.steps[read], side="right") - 1]
+    keep = np.isfinite(ours)
+    if not keep.any():
+        return math.nan
+    return float(np.mean(np.abs(ours[keep] - curve.returns[read][keep])))

@@ -22,6 +22,7 @@ uses SB3's loader, which runs any code a crafted model.zip holds.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import re
@@ -39,7 +40,7 @@ import numpy as np
 from .. import __version__
 from ..env.registry import get_spec
 from .claims import ALL_METHODS, ClaimResult, check_all
-from .reference import Comparison, authors_curves, compare_final
+from .reference import Comparison, authors_curves, compare_final, curve_gap
 from .results import (
     VALIDATION,
     RunData,
@@ -463,25 +464,36 @@ def authors_table(
     runs = [r for rs in methods.values() for r in rs]
     stops = any(r.stop is not None for r in runs)
     budget = None if stops else max(r.budget for r in runs)
+    last = step_grid(runs)[-1] if runs else 0.0
     for panel in [VALIDATION, *eval_labels(methods)]:
         key = ret(panel)
         finals = {m: [r.final(key) for r in rs if r.has(key)] for m, rs in methods.items()}
         found = compare_final(env, panel, finals, budget)
-        rank = {m: i for i, m in enumerate(order_methods([c.method for c in found]))}
-        comparisons += sorted(found, key=lambda c: rank[c.method])
+        theirs = authors_curves(env, panel)
+        for c in found:
+            # the mean curve as plotted: each method on its own steps, held to the last one
+            grid = np.union1d(step_grid(methods[c.method]), [last])
+            curves = held_curves(methods[c.method], key, grid)
+            curves = curves[~np.isnan(curves).all(axis=1)]
+            gap = curve_gap(theirs[c.method], grid, mean_ci(curves)[0]) if len(curves) else math.nan
+            comparisons.append(dataclasses.replace(c, gap=gap))
+    rank = {m: i for i, m in enumerate(order_methods([c.method for c in comparisons]))}
+    panels = [VALIDATION, *eval_labels(methods)]
+    comparisons.sort(key=lambda c: (panels.index(c.panel), rank[c.method]))
     if not comparisons:
         return [], []
     rows = [
-        "| Panel | Method | Authors' final | Ours: mean ± 95% CI (seeds) | Inside |",
-        "|---|---|---|---|---|",
+        "| Panel | Method | Authors' final | Ours: mean ± 95% CI (seeds) | Inside | Curve gap |",
+        "|---|---|---|---|---|---|",
     ]
     for c in comparisons:
         panel = f"Validation on {env}" if c.panel == VALIDATION else f"Evaluation on {c.panel}"
         ours = f"{c.mean:.1f} ± {c.half:.1f} ({c.n})" if math.isfinite(c.half) else f"{c.mean:.1f}"
+        gap = f"{c.gap:.1f}" if math.isfinite(c.gap) else "—"
         rows.append(
             f"| {panel} | {label(c.method)} | {c.authors:.1f} | {ours} | "
             + ("yes" if c.inside else "**no**")
-            + " |"
+            + f" | {gap} |"
         )
     return rows, comparisons
 
@@ -876,7 +888,9 @@ def build_report(
             md += [
                 "Against the authors' published curves: their final value beside ours; *Inside*: "
                 "theirs lies in our 95% t-interval over seeds, widened by the ±0.5 of reading "
-                "their plots.",
+                "their plots; *Curve gap*: the mean distance between our mean curve and theirs "
+                "over every step of theirs that was read from the plot (not interpolated), so "
+                "the whole of training is compared, not only its end.",
                 "",
                 *rows,
                 "",
