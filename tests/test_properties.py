@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 import crop_marl
 from crop_marl.env.crop import (
+    TIE_RULES,
     Action,
     Object,
     Radius,
@@ -238,6 +239,21 @@ def test_object_offsets_point_at_the_nearest_cells(case, eta):
         d = (nearest[0] - pos[0]) ** 2 + (nearest[1] - pos[1]) ** 2
         assert all((c[0] - pos[0]) ** 2 + (c[1] - pos[1]) ** 2 >= d for c in cells)
         assert all(c >= nearest for c in cells if (c[0] - pos[0]) ** 2 + (c[1] - pos[1]) ** 2 == d)
+
+
+@SETTINGS
+@given(full_observations(), st.integers(1, 3), st.sampled_from(TIE_RULES))
+def test_every_tie_rule_takes_the_eta_nearest_distances(case, eta, ties):
+    """Tie rules only reorder equally near cells: the distances are those of reading order."""
+    full, pos = case
+    types = (WALL, FIELD, GOAL, HOLE, OTHER)
+    out = object_offsets(full, types, eta, pos, ties)
+    reference = object_offsets(full, types, eta, pos, "reading")
+    np.testing.assert_array_equal((out**2).sum(axis=1), (reference**2).sum(axis=1))
+    for k, t in enumerate(types):
+        for dr, dc in out[k * eta : (k + 1) * eta]:
+            if (full == t).any():
+                assert full[pos[0] + int(dr), pos[1] + int(dc)] == t
 
 
 @SETTINGS

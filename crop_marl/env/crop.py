@@ -149,7 +149,9 @@ def _nearest_first(
     return order, offsets
 
 
-@lru_cache(maxsize=1 << 14)  # one entry per state seen: Mazes11 holds ~100 x 48
+# one entry per state seen (Mazes11: ~100 layouts x 48 cells), about 0.5 KB each at 11x11 and
+# 10 KB at the largest 101x101 layout: at most 4 MB and 80 MB
+@lru_cache(maxsize=1 << 13)
 def _authors_offsets(
     canvas: bytes, shape: tuple[int, int], pos: Pos, objects: tuple[int, ...], eta: int
 ) -> NDArray[np.int8]:
