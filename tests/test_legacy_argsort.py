@@ -55,28 +55,18 @@ def test_legacy_argsort_sorts(values: list[int]) -> None:
     assert [values[i] for i in order] == sorted(values)
 
 
+@pytest.mark.parametrize("eta", [1, 2])
 @pytest.mark.parametrize(
     "case", CASES["object"], ids=lambda c: f"{c['env']}-{c['layout'].count(chr(10))}"
 )
-def test_authors_ties_give_the_paper_codes_object_observation(case: dict) -> None:
+def test_authors_ties_give_the_paper_codes_object_observation(case: dict, eta: int) -> None:
     grid = parse_layout(case["layout"]).grid
-    for (r, c), theirs in zip(case["positions"], case["observations"], strict=True):
+    recorded = case["observations" if eta == 1 else "observations_eta2"]
+    for (r, c), theirs in zip(case["positions"], recorded, strict=True):
         canvas = grid.copy()
         canvas[r, c] = AGENT
-        ours = object_offsets(canvas, HOLEY_OBJECTS, 1, (r, c), "authors")
+        ours = object_offsets(canvas, HOLEY_OBJECTS, eta, (r, c), "authors")
         # their offsets are agent - cell, ours cell - agent
-        assert ours.tolist() == (-np.array(theirs)).tolist(), (case["env"], (r, c))
-
-
-@pytest.mark.parametrize(
-    "case", CASES["object"], ids=lambda c: f"{c['env']}-{c['layout'].count(chr(10))}"
-)
-def test_authors_ties_at_eta_2_give_the_paper_codes_two_nearest(case: dict) -> None:
-    grid = parse_layout(case["layout"]).grid
-    for (r, c), theirs in zip(case["positions"], case["observations_eta2"], strict=True):
-        canvas = grid.copy()
-        canvas[r, c] = AGENT
-        ours = object_offsets(canvas, HOLEY_OBJECTS, 2, (r, c), "authors")
         assert ours.tolist() == (-np.array(theirs)).tolist(), (case["env"], (r, c))
 
 
