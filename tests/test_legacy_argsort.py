@@ -99,3 +99,15 @@ def test_authors_ties_through_the_observation_type() -> None:
     # eta > 1: the nearest first, repeated when a type has fewer cells
     two = object_offsets(canvas, (3,), 2, (r, c), "authors")
     assert two[0].tolist() == two[1].tolist() == (-np.array(theirs[2])).tolist()
+
+
+def test_authors_repeat_a_short_list_before_sorting_as_the_paper_code() -> None:
+    """With fewer cells than eta the paper's code sorts the list repeated eta times, so the nearest
+    cell fills every row; reading order instead cycles through the cells, nearest first."""
+    grid = np.full((7, 7), 1, dtype=np.int8)
+    grid[0, :] = grid[-1, :] = grid[:, 0] = grid[:, -1] = 0
+    grid[3, 3] = AGENT
+    grid[2, 3] = grid[3, 5] = 3  # goals at distance 1 and 2
+    authors = object_offsets(grid, (3,), 3, (3, 3), "authors")
+    assert authors.tolist() == [[-1, 0]] * 3
+    assert object_offsets(grid, (3,), 3, (3, 3), "reading").tolist() == [[-1, 0], [0, 2], [-1, 0]]

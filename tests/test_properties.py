@@ -244,14 +244,18 @@ def test_object_offsets_point_at_the_nearest_cells(case, eta):
 @SETTINGS
 @given(full_observations(), st.integers(1, 3), st.sampled_from(TIE_RULES))
 def test_every_tie_rule_takes_the_eta_nearest_distances(case, eta, ties):
-    """Tie rules only reorder equally near cells: the distances are those of reading order."""
+    """Tie rules only reorder equally near cells: the distances are those of reading order (for a
+    type with fewer than η cells, "authors" repeats as the paper's code does, so only the type is
+    checked there)."""
     full, pos = case
     types = (WALL, FIELD, GOAL, HOLE, OTHER)
     out = object_offsets(full, types, eta, pos, ties)
     reference = object_offsets(full, types, eta, pos, "reading")
-    np.testing.assert_array_equal((out**2).sum(axis=1), (reference**2).sum(axis=1))
     for k, t in enumerate(types):
-        for dr, dc in out[k * eta : (k + 1) * eta]:
+        rows = slice(k * eta, (k + 1) * eta)
+        if (full == t).sum() >= eta:
+            np.testing.assert_array_equal((out[rows] ** 2).sum(1), (reference[rows] ** 2).sum(1))
+        for dr, dc in out[rows]:
             if (full == t).any():
                 assert full[pos[0] + int(dr), pos[1] + int(dc)] == t
 

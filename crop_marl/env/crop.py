@@ -155,15 +155,18 @@ def _nearest_first(
 def _authors_offsets(
     canvas: bytes, shape: tuple[int, int], pos: Pos, objects: tuple[int, ...], eta: int
 ) -> NDArray[np.int8]:
-    """Object's offsets with the paper code's tie order (``ties="authors"``), for one state."""
+    """Object's offsets as the paper's code computes them (``ties="authors"``), for one state: a
+    type with fewer than η cells has its list repeated η times before the sort, as there."""
     grid = np.frombuffer(canvas, dtype=OBS_DTYPE).reshape(shape)
     out = np.zeros((len(objects) * eta, 2), dtype=OBS_DTYPE)
     for k, code in enumerate(objects):
         cells = np.argwhere(grid == code)  # reading order, as the paper code's np.where
         if len(cells):
+            if len(cells) < eta:
+                cells = np.concatenate([cells] * eta)
             offsets = cells - np.asarray(pos)
             nearest = legacy_argsort((offsets**2).sum(axis=1).tolist())[:eta]
-            out[k * eta : (k + 1) * eta] = offsets[np.resize(nearest, eta)]
+            out[k * eta : (k + 1) * eta] = offsets[nearest]
     out.setflags(write=False)
     return out
 
@@ -187,7 +190,8 @@ def object_offsets(
 
     Types come in the order given, each with its η cells nearest first (Euclidean distance, ties
     by ``ties``, one of :data:`TIE_RULES`). With fewer than η cells of a type its nearest ones
-    repeat; with none at all its rows are (0, 0).
+    repeat (``authors``: as the paper's code, which sorts the list repeated η times); with none at
+    all its rows are (0, 0).
     """
     pos = locate_agent(full_obs) if pos is None else pos
     if ties == "authors":
