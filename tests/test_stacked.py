@@ -279,8 +279,20 @@ def test_per_run_learning_rates() -> None:
 
 @pytest.mark.parametrize(
     "hyper",
-    [{}, {"ent_coef": 0.01, "normalize_advantage": True, "n_steps": 8, "vf_coef": 0.25}],
-    ids=["defaults", "entropy-normalized"],
+    [
+        {},
+        {"ent_coef": 0.01, "normalize_advantage": True, "n_steps": 8, "vf_coef": 0.25},
+        # the paper's FO-A2C: a large RMSprop eps (outside the square root, as torch's) and a
+        # loose gradient clip; a larger rate, so that the steps eps shrinks stay measurable
+        {
+            "ent_coef": 0.1,
+            "vf_coef": 0.25,
+            "max_grad_norm": 40,
+            "rms_prop_eps": 0.1,
+            "learning_rate": 1e-2,
+        },
+    ],
+    ids=["defaults", "entropy-normalized", "paper"],
 )
 def test_a2c_update_matches_sb3_train(hyper: dict[str, Any]) -> None:
     model = sb3_rollout(A2C, n_envs=4, **hyper)
