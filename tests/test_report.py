@@ -254,7 +254,8 @@ def test_rliable_statistics_when_it_is_installed(sweep_dir, monkeypatch):
 
     calls = []
 
-    def get_interval_estimates(score_dict, func, reps):
+    def get_interval_estimates(score_dict, func, reps, random_state=None):
+        assert random_state is not None  # seeded: the same runs give the same intervals
         calls.append({m: s.shape for m, s in score_dict.items()})
         points = {m: func(s) for m, s in score_dict.items()}
         return points, {m: np.array([p - 1, p + 1]) for m, p in points.items()}
@@ -453,6 +454,9 @@ def test_real_rliable_draws_iqm_and_probability_of_improvement(sweep_dir, tmp_pa
     runs, _ = load_runs(sweep_dir)
     lines = rliable_section(group(runs), tmp_path)
     assert not any("rliable failed" in line for line in lines), lines
+    figures = [line for line in lines if line.strip().startswith("![")]
+    text = [line for line in lines if line not in figures]
+    assert figures and rliable_section(group(runs)) == text  # seeded: the same runs, the same CIs
     assert any(line.strip().startswith("- P(X > full-ppo): radius-ppo 0.") for line in lines)
     for name in ("iqm_HoleyGrid.png", "improvement_HoleyGrid_validation.png"):
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name

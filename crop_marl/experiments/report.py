@@ -28,6 +28,7 @@ import math
 import re
 import sys
 import time
+import warnings
 from collections import Counter
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -655,6 +656,11 @@ IMPROVEMENT_BASELINE = "full-ppo"
 """Probability of improvement is reported for each method over this one (the paper's FO-PPO)."""
 
 
+BOOTSTRAP_SEED = 0
+"""rliable's bootstrap draws from this seed (a fresh generator per estimate), so a report made
+twice from the same runs says the same intervals."""
+
+
 def rliable_section(
     grouped: dict[str, dict[str, list[RunData]]], out: Path | None = None
 ) -> list[str]:
@@ -671,7 +677,7 @@ def rliable_section(
     lines = [
         "IQM of final returns over seeds, and the probability that a method's final return beats "
         "FO-PPO's (P(X > FO-PPO), over pairs of seeds), each with a 95% stratified-bootstrap CI "
-        "(rliable, 2,000 reps).",
+        "(rliable, 2,000 reps, seeded).",
         "",
     ]
     try:
@@ -682,8 +688,8 @@ def rliable_section(
                 scores = _final_scores(methods, panel)
                 if not scores:
                     continue
-                points, cis = rly.get_interval_estimates(
-                    scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=2000
+                points, cis = _seeded_bootstrap(
+                    rly, scores, lambda x: np.array([metrics.aggregate_iqm(x)])
                 )
                 iqm[panel] = (points, cis)
                 cells = ", ".join(
@@ -699,8 +705,8 @@ def rliable_section(
                     if base is not None and m != IMPROVEMENT_BASELINE
                 }
                 if pairs and hasattr(metrics, "probability_of_improvement"):
-                    p_points, p_cis = rly.get_interval_estimates(
-                        pairs, metrics.probability_of_improvement, reps=2000
+                    p_points, p_cis = _seeded_bootstrap(
+                        rly, pairs, metrics.probability_of_improvement
                     )
                     improvement[panel] = (p_points, p_cis)
                     cells = ", ".join(
@@ -715,6 +721,17 @@ def rliable_section(
     except Exception as err:  # an optional extra; a failure of it must not cost the report
         lines.append(f"*rliable failed ({type(err).__name__}: {err}); statistics left out.*")
     return lines
+
+
+def _seeded_bootstrap(rly: Any, scores: dict[str, Any], statistic: Callable) -> tuple[Any, Any]:
+    """rliable's point estimates and 95% stratified-bootstrap CIs (2,000 reps) of ``statistic``
+    per key of ``scores``, drawn from a fresh generator seeded with :data:`BOOTSTRAP_SEED`."""
+    with warnings.catch_warnings():
+        # rliable 1.2 seeds only through arch's RandomState argument, which arch 7 deprecates.
+        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+        return rly.get_interval_estimates(
+            scores, statistic, reps=2000, random_state=np.random.RandomState(BOOTSTRAP_SEED)
+        )
 
 
 def _rliable_figures(
