@@ -29,6 +29,7 @@ from crop_marl.experiments.report import (
     build_report,
     methods_section,
     observation_parts,
+    software_line,
     target_threshold,
 )
 from crop_marl.experiments.results import (
@@ -86,6 +87,26 @@ def test_mean_ci():
     assert mean == 5.0 and math.isnan(half)
     mean, half = mean_ci(np.array([[0.0, 10.0], [2.0, 10.0]]))
     assert list(mean) == [1.0, 10.0] and half[1] == 0.0
+
+
+def test_software_line_names_each_machine_and_its_runs():
+    """Reruns of the same seeds on another CPU or torch build end elsewhere; the report says
+    which machine and software made which runs."""
+    a = {"cpu": "AMD EPYC", "python": "3.11.7", "torch": "2.13.0+cpu", "numpy": "2.4.6"}
+    b = {**a, "cpu": "Intel Xeon"}
+    runs = [_run([0], [0.0], seed) for seed in range(4)]
+    for run, versions in zip(runs, [a, a, b, {}], strict=True):
+        run.versions.update(versions)
+    assert software_line(runs) == (
+        "Made with: AMD EPYC, Python 3.11.7, torch 2.13.0+cpu, numpy 2.4.6 (2 runs); "
+        "Intel Xeon, Python 3.11.7, torch 2.13.0+cpu, numpy 2.4.6 (1 run); "
+        "1 run recorded no versions."
+    )
+    assert (
+        software_line(runs[:2])
+        == "Made with: AMD EPYC, Python 3.11.7, torch 2.13.0+cpu, numpy 2.4.6."
+    )
+    assert software_line(runs[3:]) == ""
 
 
 def _run(steps, values, seed=0):
@@ -226,6 +247,7 @@ def test_report_default_folder_and_unfinished_and_failed_runs(sweep_dir, tmp_pat
     assert path == root / "report" / "report.md"
     md = path.read_text()
     assert "Runs in" in md and "6 (4 finished, 2 not)" in md
+    assert re.search(r"^Made with: .+, Python 3\.\d+\.\d+, torch \S+, numpy \S+", md, re.M)
     assert "| 2 (+1 unfinished) |" in md and "| 2 (+1 unfinished, 1 failed) |" in md
     assert "HoleyGrid__radius-ppo__s7`: unfinished" in md
     assert "HoleyGrid__full-ppo__s9`: failed: AssertionError: boom" in md

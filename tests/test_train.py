@@ -109,7 +109,7 @@ def test_run_directory_contents(radius_run: dict[str, Any]) -> None:
     saved = json.loads((run_dir / "config.json").read_text())
     assert saved["config"]["seed"] == 0 and saved["config"] == radius_run["config"].to_json()
     assert saved["run_name"] == "HoleyGrid__radius-ppo__s0"
-    for package in ("python", "numpy", "torch", "stable-baselines3", "supersuit", "pettingzoo"):
+    for package in ("python", "cpu", "numpy", "torch", "stable-baselines3", "supersuit"):
         assert saved["versions"][package]
     events = list((run_dir / "tb").rglob("events.out.tfevents.*"))
     assert events and all(e.stat().st_size > 0 for e in events)

@@ -731,23 +731,13 @@ SECTIONS: dict[str, Callable[[Budget], dict[str, float]]] = {
 }
 
 
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def _meta(budget: Budget) -> dict[str, Any]:
-    from ..rl.train import versions
+    from ..rl.train import cpu_model, versions
 
     return {
         "mode": budget.mode,
         "budget": dict(budget.__dict__),
-        "cpu": _cpu_model(),
+        "cpu": cpu_model(),
         "timer": "process_time (CPU seconds of this process); sweep: wall time",
         "statistic": (
             f"median of {budget.reps} interleaved samples ({budget.train_reps} paired rounds "

@@ -603,6 +603,38 @@ def protocol_line(methods: dict[str, list[RunData]]) -> str:
     )
 
 
+SOFTWARE_KEYS = ("torch", "numpy", "stable-baselines3", "supersuit", "pettingzoo", "gymnasium")
+"""The packages a report names per machine (with Python and the CPU): those that decide a run's
+numbers."""
+
+
+def software_line(runs: Sequence[RunData]) -> str:
+    """What made ``runs``, from their recorded versions: one entry per distinct machine and
+    software set, with its run count (``""`` when none recorded any). The same seeds end
+    elsewhere on another CPU or torch build, so a reader needs this to compare reruns."""
+
+    def setting(r: RunData) -> str:
+        v = r.versions
+        packages = ", ".join(f"{k} {v[k]}" for k in SOFTWARE_KEYS if k in v)
+        return f"{v.get('cpu', 'CPU not recorded')}, Python {v.get('python', '?')}, {packages}"
+
+    counts = Counter(setting(r) for r in runs if r.versions)
+    if not counts:
+        return ""
+    parts = [f"{s} ({_runs(n)})" if len(counts) > 1 else s for s, n in counts.most_common()]
+    missing = sum(1 for r in runs if not r.versions)
+    return (
+        "Made with: "
+        + "; ".join(parts)
+        + (f"; {_runs(missing)} recorded no versions" if missing else "")
+        + "."
+    )
+
+
+def _runs(n: int) -> str:
+    return f"{n} run" if n == 1 else f"{n} runs"
+
+
 def trainer_text(runs: Sequence[RunData]) -> str:
     """Which trainer made ``runs``: ``SB3 (`learn()`)``, ``the batched trainer (...)`` or both
     with their counts, so a reader knows what each number came from."""
@@ -853,6 +885,8 @@ def build_report(
         "directories alone (config.json, metrics.csv, summary.json, model.zip).",
         "",
     ]
+    if software := software_line(runs):
+        md += [software, ""]
     if claims:
         md += ["## The paper's claims", "", CLAIMS_INTRO, ""]
         if others:

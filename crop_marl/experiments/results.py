@@ -138,6 +138,8 @@ class RunData:
         trainer: what trained it: ``sb3`` or ``batched``.
         batch_size: how many runs trained together in its process (1 under SB3); a batched run's
             ``wall_seconds`` is its whole batch's, shared by them.
+        versions: what config.json recorded it was made with (python, platform, cpu, packages);
+            empty for runs that recorded none.
     """
 
     experiment: str
@@ -160,6 +162,7 @@ class RunData:
     config: dict[str, Any] = field(default_factory=dict)
     trainer: str = "sb3"
     batch_size: int = 1
+    versions: dict[str, str] = field(default_factory=dict)
 
     @property
     def wall_per_run(self) -> float:
@@ -276,6 +279,7 @@ def load_run(run_dir: str | Path, experiment: str | None = None) -> RunData:
     stop = config.get("stop")
     trainer = data.get("trainer") if isinstance(data.get("trainer"), dict) else {}
     batch = trainer.get("batch") if isinstance(trainer.get("batch"), list) else []
+    versions = data.get("versions") if isinstance(data.get("versions"), dict) else {}
     return RunData(
         experiment=experiment or run_dir.parent.name,
         method=data.get("method", "?"),
@@ -297,6 +301,7 @@ def load_run(run_dir: str | Path, experiment: str | None = None) -> RunData:
         config=config,
         trainer=str(trainer.get("name", config.get("trainer", "sb3"))),
         batch_size=max(1, len(batch)),
+        versions={str(k): str(v) for k, v in versions.items()},
     )
 
 

@@ -574,7 +574,21 @@ def _without_augmentation(obs: ObservationType) -> ObservationType:
     return obs
 
 
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; elsewhere ``platform.processor()``)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
 def versions() -> dict[str, str]:
+    """What a run was made with: Python, the platform, the CPU and the packages that decide its
+    numbers. Float rounding differs between CPUs, so the same seed can end elsewhere on another
+    machine; the report prints these beside the runs."""
     pkgs = [
         "crop-marl",
         "numpy",
@@ -584,7 +598,11 @@ def versions() -> dict[str, str]:
         "pettingzoo",
         "gymnasium",
     ]
-    out = {"python": platform.python_version(), "platform": platform.platform()}
+    out = {
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "cpu": cpu_model(),
+    }
     for pkg in pkgs:
         try:
             out[pkg] = metadata.version(pkg)
