@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 # The CLI imports this module for every command and the rl layer imports torch, so
 # imports from crop_marl.rl stay inside the functions that train or load a model.
@@ -156,6 +157,20 @@ def _pyplot() -> Any:
     return plt
 
 
+def plotted_curves(
+    runs: Sequence[RunData], key: str, last: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """One method's curves as the report plots them: on its own evaluation steps (lines join
+    them, as in the paper's plots), held to the experiment's ``last`` step.
+
+    Returns:
+        grid: (k,) steps; curves: (seeds with any value of ``key``, k) values held on ``grid``.
+    """
+    grid = np.union1d(step_grid(runs), [last])
+    curves = held_curves(runs, key, grid)
+    return grid, curves[~np.isnan(curves).all(axis=1)]
+
+
 def plot_curves(experiment: str, methods: dict[str, list[RunData]], path: Path) -> Path:
     """The experiment's learning curves as one PNG (panels: Validation, then each eval env)."""
     plt = _pyplot()
@@ -175,11 +190,7 @@ def plot_curves(experiment: str, methods: dict[str, list[RunData]], path: Path) 
             pad = max(5.0, 0.05 * (high - low))
             ax.set_ylim(low - pad, high + pad)
         for m in names:
-            # each method on its own evaluation steps (lines join them, as in the paper's plots),
-            # held to the experiment's last step
-            grid = np.union1d(step_grid(methods[m]), [last])
-            curves = held_curves(methods[m], ret(panel), grid)
-            curves = curves[~np.isnan(curves).all(axis=1)]
+            grid, curves = plotted_curves(methods[m], ret(panel), last)
             if not len(curves):
                 continue
             mean, half = mean_ci(curves)
@@ -466,20 +477,17 @@ def authors_table(
     stops = any(r.stop is not None for r in runs)
     budget = None if stops else max(r.budget for r in runs)
     last = step_grid(runs)[-1] if runs else 0.0
-    for panel in [VALIDATION, *eval_labels(methods)]:
+    panels = [VALIDATION, *eval_labels(methods)]
+    for panel in panels:
         key = ret(panel)
         finals = {m: [r.final(key) for r in rs if r.has(key)] for m, rs in methods.items()}
         found = compare_final(env, panel, finals, budget)
         theirs = authors_curves(env, panel)
         for c in found:
-            # the mean curve as plotted: each method on its own steps, held to the last one
-            grid = np.union1d(step_grid(methods[c.method]), [last])
-            curves = held_curves(methods[c.method], key, grid)
-            curves = curves[~np.isnan(curves).all(axis=1)]
+            grid, curves = plotted_curves(methods[c.method], key, last)  # the mean curve drawn
             gap = curve_gap(theirs[c.method], grid, mean_ci(curves)[0]) if len(curves) else math.nan
             comparisons.append(dataclasses.replace(c, gap=gap))
     rank = {m: i for i, m in enumerate(order_methods([c.method for c in comparisons]))}
-    panels = [VALIDATION, *eval_labels(methods)]
     comparisons.sort(key=lambda c: (panels.index(c.panel), rank[c.method]))
     if not comparisons:
         return [], []
