@@ -468,6 +468,33 @@ def test_report_compares_with_the_authors_and_another_protocol(sweep_dir, tmp_pa
     assert "Grey: the paper authors' published mean curves" in md
 
 
+def test_real_rliable_intervals_are_the_same_whatever_numpys_global_state(tmp_path):
+    """rliable 1.2 resamples with numpy's global generator, ignoring its random_state: the
+    report seeds that generator for each estimate and puts it back."""
+    pytest.importorskip("rliable")
+    from crop_marl.experiments.report import rliable_section
+
+    finals = np.random.default_rng(3).normal(0.0, 20.0, size=(2, 8))
+    methods = {
+        m: [
+            RunData("e", m, seed, "HoleyGrid", {"steps": np.array([0.0]),
+                    "validation/return": np.array([value])})
+            for seed, value in enumerate(row)
+        ]
+        for m, row in zip(("full-ppo", "radius-ppo"), finals, strict=True)
+    }  # fmt: skip
+    sections = []
+    for global_seed in (1, 2):
+        np.random.seed(global_seed)  # noqa: NPY002 - the global generator is the point
+        sections.append(rliable_section({"e": methods}))
+        # ... and it is left as it was found
+        expected = np.random.RandomState(global_seed).randint(1 << 30)
+        assert np.random.randint(1 << 30) == expected  # noqa: NPY002
+    assert not any("rliable failed" in line for line in sections[0]), sections[0]
+    assert any(line.startswith("- e, validation: IQM full-ppo ") for line in sections[0])
+    assert sections[0] == sections[1]
+
+
 def test_real_rliable_draws_iqm_and_probability_of_improvement(sweep_dir, tmp_path):
     pytest.importorskip("rliable")
     from crop_marl.experiments.report import rliable_section

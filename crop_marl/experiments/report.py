@@ -765,13 +765,23 @@ def rliable_section(
 
 def _seeded_bootstrap(rly: Any, scores: dict[str, Any], statistic: Callable) -> tuple[Any, Any]:
     """rliable's point estimates and 95% stratified-bootstrap CIs (2,000 reps) of ``statistic``
-    per key of ``scores``, drawn from a fresh generator seeded with :data:`BOOTSTRAP_SEED`."""
-    with warnings.catch_warnings():
-        # rliable 1.2 seeds only through arch's RandomState argument, which arch 7 deprecates.
-        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
-        return rly.get_interval_estimates(
-            scores, statistic, reps=2000, random_state=np.random.RandomState(BOOTSTRAP_SEED)
-        )
+    per key of ``scores``, every draw from :data:`BOOTSTRAP_SEED`.
+
+    rliable 1.2's stratified bootstraps take their resampling indices from numpy's *global*
+    generator whatever ``random_state`` says (``np.random.choice`` in ``update_indices``), so the
+    global generator is seeded for the call and put back after it; ``random_state`` still seeds
+    whatever arch draws itself."""
+    saved = np.random.get_state()  # noqa: NPY002 - rliable draws from the global generator
+    np.random.seed(BOOTSTRAP_SEED)  # noqa: NPY002
+    try:
+        with warnings.catch_warnings():
+            # arch 7 deprecates the RandomState argument, rliable 1.2's only way to pass one
+            warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+            return rly.get_interval_estimates(
+                scores, statistic, reps=2000, random_state=np.random.RandomState(BOOTSTRAP_SEED)
+            )
+    finally:
+        np.random.set_state(saved)  # noqa: NPY002
 
 
 def _rliable_figures(
