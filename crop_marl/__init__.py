@@ -13,12 +13,14 @@ from __future__ import annotations
 
 from typing import Any
 
-from .env.augment import Rad
-from .env.crop import Action, Composed, Full, Object, Radius, make_observation
-from .env.grid import Layout, LayoutError, load_layout, parse_layout
-from .env.gym_env import GridEnv, register_all
-from .env.parallel_env import GridParallelEnv, env, parallel_env, raw_env
-from .env.registry import EnvSpec, get_spec, names
+from .gridworld.augment import Rad
+from .gridworld.crop import Action, Full, Object, Radius
+from .gridworld.grid import Layout, LayoutError, load_layout, parse_layout
+from .gridworld.gym_env import GridEnv, register_all
+from .gridworld.observations import Composed, make_observation
+from .gridworld.parallel_env import GridParallelEnv, env, parallel_env, raw_env
+from .gridworld.registry import EnvSpec, get_spec, names
+from .gridworld.wrappers import KeepEndedAgents
 
 __version__ = "0.1.0"
 
@@ -32,6 +34,7 @@ __all__ = [
     "GYM_IDS",
     "GridEnv",
     "GridParallelEnv",
+    "KeepEndedAgents",
     "Layout",
     "LayoutError",
     "Object",

@@ -18,13 +18,13 @@ from numpy.typing import NDArray
 
 from . import __version__
 from .argtypes import positive_int
-from .env.crop import make_observation, parse_observation_arg
-from .env.parallel_env import GridParallelEnv
-from .env.play import play
-from .env.registry import get_spec, names
-from .env.render import ansi, coverage_rgb, layout_rgb, mosaic, rgb_array
 from .experiments import bench, report, sweep
-from .rl.choices import ALGOS, VEC_BACKENDS
+from .gridworld.observations import make_observation, parse_observation_arg
+from .gridworld.parallel_env import GridParallelEnv
+from .gridworld.play import play
+from .gridworld.registry import get_spec, names
+from .gridworld.render import ansi, coverage_rgb, layout_rgb, mosaic, rgb_array
+from .rl.choices import ALGO_CHOICES, CRITICS, DETERMINISTIC, VEC_BACKENDS
 from .rl.video import EpisodeRecorder, check_video_path, write_video
 from .tables import format_table
 
@@ -134,7 +134,7 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 
 def _config_from_args(args: argparse.Namespace):
-    from .rl.train import RunConfig  # torch: imported by the commands that train or evaluate
+    from .rl.config import RunConfig  # torch: imported by the commands that train or evaluate
 
     stop = None
     if args.stop is not None:
@@ -167,6 +167,9 @@ def _config_from_args(args: argparse.Namespace):
         vec=args.vec,
         fast_torch=args.fast_torch,
         trainer=args.trainer,
+        deterministic=args.deterministic,
+        critic=args.critic,
+        shared_parameters=args.shared_parameters,
     )
 
 
@@ -203,10 +206,27 @@ def cmd_train(args: argparse.Namespace) -> int:
     from .rl.train import train
 
     config = _config_from_args(args)
+    if config.deterministic == "portable":  # before torch's first kernel, which validate runs
+        from .rl.determinism import pin_environment
+
+        pin_environment()
     config.validate()
     run_dir = Path(args.out) / config.run_name if args.out_is_parent else Path(args.out)
     summary = train(config, run_dir, progress_bar=not args.no_progress, force=args.force)
     print_summary(summary, run_dir)
+    return 0
+
+
+def cmd_digest(args: argparse.Namespace) -> int:
+    from .rl.digest import digest_lines
+
+    for path in args.runs:
+        if not Path(path).is_dir():
+            raise ValueError(f"RUNS {path!r} is not a folder")
+    lines = digest_lines(args.runs)
+    if not lines:
+        raise ValueError(f"no finished runs under {' '.join(args.runs)}")
+    print("\n".join(lines))
     return 0
 
 
@@ -216,12 +236,43 @@ def _error_line(err: BaseException) -> str:
     return fs_error_line(err) if isinstance(err, OSError) and err.filename else str(err)
 
 
-def video_path(video: Path, label: str, several: bool) -> Path:
-    """``--video`` itself for one recording; ``NAME-<label>.gif`` beside it for each of several."""
-    if not several:
-        return video
-    safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in label)
-    return video.with_name(f"{video.stem}-{safe}{video.suffix}")
+def _safe_label(label: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in label)
+
+
+def video_paths(
+    video: Path, run_dirs: Sequence[str], envs: Sequence[str]
+) -> dict[tuple[str, str], Path]:
+    """(run_dir, env) → its video file: ``--video`` itself for one recording; for several,
+    ``NAME-<env>.gif`` (one run) or ``NAME-<run>-<env>.gif`` beside it, each file its own
+    (runs of one name in different folders are told apart by their folders, ``expA-R``).
+
+    Raises:
+        ValueError: two recordings that would still share a file (a run or env given twice).
+    """
+    from .rl.checks import distinct_stems, path_labels
+
+    pairs = [(r, e) for r in run_dirs for e in envs]
+    if len(pairs) == 1:
+        return {pairs[0]: video}
+    runs = dict(zip(run_dirs, path_labels(run_dirs), strict=True))
+    labels = {(r, e): e if len(run_dirs) == 1 else f"{runs[r]}-{e}" for r, e in pairs}
+    seen: dict[str, tuple[str, str]] = {}
+    for (r, e), label in labels.items() if len(labels) == len(pairs) else []:
+        if label in seen:
+            raise ValueError(
+                f"--video: run {seen[label][0]} on {seen[label][1]} and run {r} on {e} would "
+                f"write one file ({label}); give each run and env once"
+            )
+        seen[label] = (r, e)
+    if len(labels) < len(pairs):
+        twice = next(p for p in pairs if pairs.count(p) > 1)
+        raise ValueError(
+            f"--video: run {twice[0]} on {twice[1]} is asked for twice and would write one file "
+            "twice; give each run and env once"
+        )
+    stem = distinct_stems(list(labels.values()), _safe_label)
+    return {p: video.with_name(f"{video.stem}-{stem[labels[p]]}{video.suffix}") for p in pairs}
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -230,7 +281,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from .rl.train import evaluate_run, load_run  # torch: imported by the commands that evaluate
 
     video = check_video_path(args.video) if args.video else None
-    several = len(args.run_dir) * len(args.env) > 1
+    videos = video_paths(video, args.run_dir, args.env) if video else {}
     det = None if args.deterministic is None else args.deterministic == "greedy"
     columns = ("env", "episodes", "return", "per agent", "success", "holes", "collisions")
     right = ("episodes", "return", "success", "holes", "collisions")
@@ -266,8 +317,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 )
             )
             if recorder is not None and video is not None:
-                label = target if len(args.run_dir) == 1 else f"{Path(run_dir).name}-{target}"
-                path = write_video(recorder.frames(), video_path(video, label, several))
+                path = write_video(recorder.frames(), videos[run_dir, target])
                 kept, frames = len(recorder.states), recorder.n_frames
                 print(f"wrote {path} ({kept} episode{'s' * (kept != 1)}, {frames} frames)")
         if rows:
@@ -332,7 +382,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train one run with the paper's protocol")
     p.add_argument("--env", default="HoleyGrid", help="training env (name or layout file)")
     p.add_argument("--observation", type=_observation, default=None, help=OBS_HELP)
-    p.add_argument("--algo", choices=ALGOS, default="ppo")
+    p.add_argument(
+        "--algo",
+        choices=ALGO_CHOICES,
+        default="ppo",
+        help="ppo, a2c, or mappo (PPO with --critic state; batched trainer)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=positive_int, default=1_000_000, help="step budget (default 1M)")
     p.add_argument(
@@ -401,9 +456,41 @@ def build_parser() -> argparse.ArgumentParser:
         help="sb3: SB3's learn() (the reference); batched: the same PPO/A2C on stacked networks, "
         "the trainer sweeps use to train many runs per process",
     )
+    p.add_argument(
+        "--deterministic",
+        choices=DETERMINISTIC,
+        default="off",
+        help="off: the same bits on this machine; portable: the same bits on any x86-64 CPU "
+        "(torch's and MKL's kernels pinned, no oneDNN; slower, see README)",
+    )
+    p.add_argument(
+        "--critic",
+        choices=CRITICS,
+        default="observation",
+        help="what the critic reads (batched trainer): the actor's observation (default), the "
+        "env's state() and the agent's one-hot index (centralised, MAPPO), or the agent's full "
+        "observation (asymmetric actor-critic)",
+    )
+    p.add_argument(
+        "--separate-parameters",
+        dest="shared_parameters",
+        action="store_false",
+        help="one actor and critic per agent index instead of one shared network (batched "
+        "trainer; the model then acts only with the training agent count)",
+    )
     p.add_argument("--force", action="store_true", help="redo a finished run")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_train, out_is_parent=True)
+
+    p = sub.add_parser(
+        "digest",
+        help="one sha256 per finished run over its metrics (no timings) and policy weights",
+        description="Print '<sha256>  <name>' for every finished run under RUNS (a run or a sweep "
+        "folder; name: its path under RUNS, e.g. HoleyGrid/HoleyGrid__full-ppo__s0). Two runs "
+        "with the same line learned and measured the same bits.",
+    )
+    p.add_argument("runs", nargs="+", metavar="RUNS", help="run or sweep folders")
+    p.set_defaults(func=cmd_digest)
 
     from .rl.rundir import TRUST_PICKLE_HELP
 
@@ -426,7 +513,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="FILE",
         help="record the episodes to FILE.gif (Pillow) or FILE.mp4 (crop-marl[video]); with "
-        "several runs or envs, one file each: FILE-<env>.gif, FILE-<run>-<env>.gif",
+        "several runs or envs, one file each: FILE-<env>.gif, FILE-<run>-<env>.gif (runs of "
+        "one name in two folders: FILE-<folder>-<run>-<env>.gif)",
     )
     p.add_argument(
         "--video-episodes",

@@ -2,8 +2,9 @@
 
 No dependency beyond the standard library, so ``crop-marl envs`` works on the bare environment
 install. A table wider than the terminal gives its widest columns less room and wraps their cells
-onto more lines: between words first, inside words only where that is not enough, and the first
-column (the rows' names) last, so names stay whole wherever the terminal allows it.
+onto more lines, only ever between words: a word (a number such as ``39.36``, a name such as
+``HoleyGridShift2_2a``) is never cut. Where even one word per line does not fit, the table turns
+into records, one block a row (``column: value`` lines), folded the same way.
 """
 
 from __future__ import annotations
@@ -13,34 +14,49 @@ import textwrap
 from collections.abc import Sequence
 
 GAP = "  "
-MIN_WIDTH = 4
-"""No column is squeezed below this many characters; the terminal wraps what is still too wide."""
 
 
-def _widths(cells: list[list[str]], width: int) -> list[int]:
-    """Column widths that fit ``width``: first every column down to its longest word (cells then
-    fold between words), then the other columns below that, and the first (the rows' names) last."""
+def _words(text: str) -> list[str]:
+    return text.split() or [""]
+
+
+def _widths(cells: list[list[str]], width: int) -> list[int] | None:
+    """Column widths that fit ``width``, each at least its longest word; the widest columns give
+    up room first. None where the longest words alone do not fit."""
     n = len(cells[0])
     widths = [max(len(row[k]) for row in cells) for k in range(n)]
-    words = [max(len(w) for row in cells for w in row[k].split() or [""]) for k in range(n)]
+    floors = [max(len(w) for row in cells for w in _words(row[k])) for k in range(n)]
     room = width - len(GAP) * (n - 1)
-    for floors, columns in (
-        (words, range(n)),
-        ([MIN_WIDTH] * n, range(1, n)),
-        ([MIN_WIDTH] * n, range(n)),
-    ):
-        while sum(widths) > room:
-            k = max(columns, key=lambda j: widths[j] - floors[j])
-            if widths[k] <= floors[k]:
-                break
-            widths[k] -= 1
+    if sum(floors) > room:
+        return None
+    while sum(widths) > room:
+        k = max(range(n), key=lambda j: widths[j] - floors[j])
+        widths[k] -= 1
     return widths
 
 
 def _fold(text: str, width: int) -> list[str]:
+    """``text`` in lines of at most ``width`` characters, broken only between words (a longer
+    word keeps its own line)."""
     if len(text) <= width:
         return [text]
-    return textwrap.wrap(text, width) or [""]
+    return textwrap.wrap(text, width, break_long_words=False, break_on_hyphens=False) or [""]
+
+
+def _records(cells: list[list[str]], width: int, title: str | None) -> str:
+    """The table as one block per row: its first cell, then ``column: value`` lines."""
+    header, *rows = cells
+    lines = [title] if title else []
+    for row in rows:
+        lines.append(row[0])
+        for name, value in zip(header[1:], row[1:], strict=True):
+            if not value:
+                continue
+            first = f"  {name}: "
+            folded = _fold(value, max(width - len(first), 1))
+            lines.append(first + folded[0])
+            lines += ["    " + line for line in folded[1:]]
+    return "\n".join(lines)
 
 
 def format_table(
@@ -50,7 +66,7 @@ def format_table(
     width: int | None = None,
     right: Sequence[str] = (),
 ) -> str:
-    """The table as text, at most ``width`` characters wide where the columns allow.
+    """The table as text, at most ``width`` characters wide where its words allow.
 
     Args:
         columns: header of each column.
@@ -65,6 +81,8 @@ def format_table(
     if any(len(row) != len(columns) for row in cells):
         raise ValueError(f"every row needs {len(columns)} cells, one per column {list(columns)}")
     widths = _widths(cells, width)
+    if widths is None:
+        return _records(cells, width, title)
     lines = [title] if title else []
     for n, row in enumerate(cells):
         folded = [_fold(text, w) for text, w in zip(row, widths, strict=True)]

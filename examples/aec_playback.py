@@ -12,7 +12,7 @@ import argparse
 from pathlib import Path
 
 import crop_marl
-from crop_marl.env.grid import ACTION_NAMES
+from crop_marl.gridworld.grid import ACTION_NAMES
 from crop_marl.rl.train import RunConfig, load_run, train
 
 

@@ -42,7 +42,11 @@ def main() -> None:
     for _agent in aec.agent_iter(max_iter=20):
         *_, terminated, truncated, _ = aec.last()
         aec.step(None if terminated or truncated else int(rng.integers(4)))
-    print("Mazes7 (AEC): played", aec.unwrapped.core.world.t, "steps")
+    par = aec.unwrapped  # the Parallel env inside: read-only layout and positions
+    print(
+        f"Mazes7 (AEC): layout {par.layout_index} of the pool, agents at {par.agent_positions}"
+        f" ({', '.join(par.action_meanings)})"
+    )
 
     # Gymnasium, one agent; the step limit is Gymnasium's max_episode_steps alone
     gym_env = gymnasium.make("crop_marl/Maze7-v0", observation="action", max_episode_steps=30)

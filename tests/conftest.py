@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from crop_marl.env.grid import parse_layout
-from crop_marl.env.registry import EnvSpec
+from crop_marl.gridworld.grid import parse_layout
+from crop_marl.gridworld.registry import EnvSpec
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -1,4 +1,4 @@
-"""crop_marl.env.augment: RAD (random crop, translate and cutout of the full observation).
+"""crop_marl.gridworld.augment: RAD (random crop, translate and cutout of the full observation).
 
 To see what an augmentation did, the tests feed it a grid whose every cell holds its own flat
 index (0 … rows·cols−1, all >= 0): each visible output cell then says where it came from, and −1
@@ -12,8 +12,9 @@ import pytest
 from gymnasium.spaces import Box
 
 import crop_marl
-from crop_marl.env.augment import FILL, Rad, rad, rad_sizes
-from crop_marl.env.crop import full_space, make_observation
+from crop_marl.gridworld.augment import FILL, Rad, rad, rad_sizes
+from crop_marl.gridworld.crop import full_space
+from crop_marl.gridworld.observations import make_observation
 
 
 def _index_grid(n):

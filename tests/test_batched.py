@@ -19,7 +19,8 @@ from conftest import PAPER_A2C
 from stable_baselines3 import A2C, PPO
 
 from crop_marl.rl.batched import batch_key, resolve_device, train_batch, unsupported
-from crop_marl.rl.train import RunConfig, load_run, train
+from crop_marl.rl.config import RunConfig
+from crop_marl.rl.train import load_run, train
 from crop_marl.rl.vec import make_vec_env
 
 TINY = {"n_steps": 128, "batch_size": 64, "n_epochs": 2}  # 256 steps a rollout on 2 copies

@@ -17,9 +17,10 @@ from stable_baselines3 import PPO
 
 from crop_marl.cli import main
 from crop_marl.experiments.results import read_metrics
-from crop_marl.experiments.sweep import RunLock, lock_path, plan_jobs, run_sweep
+from crop_marl.experiments.sweep import run_sweep
+from crop_marl.experiments.sweep_jobs import lock_path, plan_jobs
 from crop_marl.experiments.sweep_spec import SpecError, load_spec, parse_spec
-from crop_marl.rl.train import is_finished
+from crop_marl.rl.rundir import RunLock, is_finished
 
 SPEC = """
 seeds = 2
@@ -57,7 +58,8 @@ def test_plan_jobs_groups_batched_runs_by_key() -> None:
     spec = parse_spec(
         {
             "seeds": 5,
-            "defaults": {"n_envs": 2, "trainer": "batched"},
+            # one rollout (256 steps x 2 copies) is the whole budget
+            "defaults": {"n_envs": 2, "trainer": "batched", "hyperparams": {"n_steps": 256}},
             "experiment": [{"env": "HoleyGrid", "steps": 512}],
             "method": [
                 {"observation": "full"},

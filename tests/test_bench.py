@@ -49,6 +49,12 @@ def expected_keys() -> set[str]:
     keys |= {"sweep_scaling", "sweep_seconds.1", "sweep_seconds.2"}
     keys |= {"train_batched_speedup", "train_batched_speedup_32", "train_batched_speedup_1"}
     keys |= {"train_batched.steps_per_second.sb3"}
+    keys |= {"train_batched.steps_per_second.mappo", "train_batched.mappo_time_ratio"}
+    for what in ("8", "sb3"):
+        keys |= {
+            f"train_batched.wall_seconds.{what}",
+            f"train_batched.wall_steps_per_second.{what}",
+        }
     for n in (1, 8, 32):
         keys |= {
             f"train_batched.steps_per_second.{n}",

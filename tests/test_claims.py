@@ -34,6 +34,13 @@ EVERY = 8192
 SEEDS = range(8)
 
 
+@pytest.fixture(autouse=True)
+def few_resamples(monkeypatch):
+    """The verdicts' seed resamples (claims.RESAMPLES, 1,000 in reports) cut to 50: enough for
+    the shares' tests, and the rest of this file checks verdicts, not shares."""
+    monkeypatch.setattr(claims, "RESAMPLES", 50)
+
+
 def make_run(
     experiment: str,
     method: str,
@@ -383,3 +390,51 @@ def test_thresholds_are_named_constants():
     # the rule text quotes the constants, so report and code cannot drift apart
     c6 = next(c for c in claims.CLAIMS if c.id == "C6")
     assert "≥ 28" in c6.rule and "140k" in c6.rule
+
+
+def _fo_generalises_on(seeds: set[int]) -> list[RunData]:
+    """paper_like with Mazes7's FO generalising to Maze7 (-10) on ``seeds``, failing (-100) on
+    the others."""
+    runs = [r for r in paper_like() if not (r.experiment == "Mazes7" and r.method == FO)]
+    for seed in SEEDS:
+        final = -10 if seed in seeds else -100
+        runs.append(
+            make_run(
+                "Mazes7", FO, seed, "Mazes7", "Maze7", 200_000, const(38), step_fn(0, final, 1)
+            )
+        )
+    return runs
+
+
+def test_a_verdict_other_seeds_would_repeat_holds_in_every_resample():
+    results = check_all(paper_like())
+    assert {c.id: c.held_share for c in results} == {f"C{i}": 1.0 for i in range(1, 9)}
+    v = {c.id: c for c in check_all(_fo_generalises_on(set(SEEDS)))}
+    assert v["C5"].status == NOT_HELD and v["C5"].held_share == 0.0
+
+
+def test_a_verdict_that_rests_on_few_seeds_holds_in_some_resamples_only():
+    # FO's Maze7 mean: 3 of 8 seeds at -10, 5 at -100: -66.25 <= -50, held; a resample with
+    # 5+ of the good seeds (mean -43.75 or more) does not hold
+    runs = _fo_generalises_on({0, 1, 2})
+    c5 = next(c for c in check_all(runs, resamples=1000) if c.id == "C5")
+    assert c5.status == HELD
+    # the exact share: P(binomial(8, 3/8) <= 4), the resamples in which FO's mean stays <= -50
+    exact = sum(math.comb(8, k) * (3 / 8) ** k * (5 / 8) ** (8 - k) for k in range(5))
+    assert 0.8 < exact < 0.95
+    assert abs(c5.held_share - exact) < 0.05
+    again = next(c for c in check_all(runs, resamples=1000) if c.id == "C5")
+    assert again.held_share == c5.held_share  # seeded: the same report twice
+
+
+def test_the_claims_table_prints_the_share_beside_the_verdict():
+    from crop_marl.experiments.report_tables import claims_table
+
+    rows = claims_table(check_all(_fo_generalises_on({0, 1, 2}), resamples=200))
+    c5 = next(r for r in rows if r.startswith("| **C5**"))
+    assert "**held** (holds in " in c5 and "% of resamples)" in c5
+    c1 = next(r for r in rows if r.startswith("| **C1**"))
+    assert "**held** (holds in 100% of resamples)" in c1
+    unrun = claims_table(check_all([r for r in paper_like() if r.method != RAD], resamples=10))
+    c4 = next(r for r in unrun if r.startswith("| **C4**"))
+    assert c4.endswith("| not run |")

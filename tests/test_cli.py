@@ -12,7 +12,7 @@ import pytest
 
 from crop_marl.argtypes import positive_int
 from crop_marl.cli import build_parser, main
-from crop_marl.rl.train import is_finished
+from crop_marl.rl.rundir import is_finished
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -149,7 +149,7 @@ def test_train_then_evaluate(tmp_path: Path, capsys: pytest.CaptureFixture[str])
         "--observation",
         "radius",
         "--steps",
-        "2048",
+        "4096",  # one rollout of SB3's 2,048 steps on 2 copies: a smaller budget is refused
         "--eval-every",
         "1024",
         "--n-envs",
@@ -232,21 +232,22 @@ def test_python_dash_m_runs_the_command_line() -> None:
     assert done.returncode == 0 and done.stdout.startswith("crop-marl ")
 
 
-def test_envs_table_folds_at_80_columns_keeping_every_name_whole(
-    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+@pytest.mark.parametrize("columns", [40, 60, 80, 120])
+def test_envs_table_folds_at_word_boundaries_keeping_names_and_numbers_whole(
+    columns: int, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from crop_marl.env.registry import names
+    from crop_marl.gridworld.registry import get_spec, names
 
-    monkeypatch.setenv("COLUMNS", "80")
+    monkeypatch.setenv("COLUMNS", str(columns))
     code, out, _ = run(["envs"], capsys)
     assert code == 0
     lines = out.splitlines()
-    assert max(len(line) for line in lines) <= 80
-    first_cells = {line.split("  ")[0].strip() for line in lines}
-    assert set(names()) <= first_cells  # no name cut or folded
+    assert max(len(line) for line in lines) <= columns
+    words = {w.rstrip(",") for line in lines for w in line.split()}
+    assert set(names()) <= words  # no name cut
+    optimal = {f"{get_spec(n).optimal_return:g}" for n in names() if n != "Mazes"}
+    assert optimal <= words  # no number cut (39.36 was once 39.3/6)
     assert "…" not in out
-    # the evaluated-on names are all there, folded onto more lines
-    assert "HoleyGridShift2_4a" in out.replace("\n", "").replace(" ", "")
 
 
 def test_evaluate_table_fits_80_columns(

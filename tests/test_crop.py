@@ -1,6 +1,6 @@
-"""crop_marl.env.crop: the CROP observation functions, checked against arrays worked out by hand
-from the layout text, their spaces, the observation spec API and their use as supersuit transforms.
-
+"""crop_marl.gridworld.crop: the CROP observation functions, checked against arrays worked out by
+hand from the layout text, their spaces, the observation spec API and their use as supersuit
+transforms.
 HoleyGrid, with (row, col) indices::
 
       012345678
@@ -35,22 +35,24 @@ import supersuit
 from gymnasium.spaces import Box
 
 import crop_marl
-from crop_marl.env.crop import (
+from crop_marl.gridworld.crop import (
     Action,
-    Composed,
     Full,
     Object,
     Radius,
     action,
     full_space,
-    locate_agent,
-    make_observation,
     object_offsets,
-    observation_params,
-    parse_observation_arg,
     radius,
 )
-from crop_marl.env.grid import FIELD, GOAL, HOLE, OTHER, WALL
+from crop_marl.gridworld.grid import FIELD, GOAL, HOLE, OTHER, WALL
+from crop_marl.gridworld.observation_type import locate_agent
+from crop_marl.gridworld.observations import (
+    Composed,
+    make_observation,
+    observation_params,
+    parse_observation_arg,
+)
 
 pytestmark = pytest.mark.filterwarnings(
     "ignore:The observation contains negative numbers:UserWarning"

@@ -1,4 +1,5 @@
-"""crop_marl.env.engine: the step rules, and the multi-agent collision rules seen through the env.
+"""crop_marl.gridworld.engine: the step rules, and the multi-agent collision rules seen through
+the env.
 
 Collision layouts use the small open room of conftest.ROOM (rows 1-3, cols 1-5, goal at (3, 5))::
 
@@ -16,7 +17,7 @@ import pytest
 from conftest import ROOM, spec_from_text
 
 import crop_marl
-from crop_marl.env.engine import (
+from crop_marl.gridworld.engine import (
     BLOCKED_BY_AGENT,
     BUMPED_WALL,
     FELL_IN_HOLE,
@@ -24,7 +25,7 @@ from crop_marl.env.engine import (
     REACHED_GOAL,
     GridWorld,
 )
-from crop_marl.env.grid import AGENT, GOAL, OTHER, parse_layout
+from crop_marl.gridworld.grid import AGENT, GOAL, OTHER, parse_layout
 
 UP, RIGHT, DOWN, LEFT = range(4)
 

@@ -18,10 +18,11 @@ from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test, ren
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import crop_marl
-from crop_marl.env import render
-from crop_marl.env.crop import Action, Object, Radius
-from crop_marl.env.grid import AGENT, FIELD, optimal_return
-from crop_marl.env.registry import get_spec
+from crop_marl.gridworld import render
+from crop_marl.gridworld.crop import Action, Object, Radius
+from crop_marl.gridworld.grid import AGENT, FIELD, optimal_return
+from crop_marl.gridworld.registry import get_spec
+from crop_marl.gridworld.wrappers import KeepEndedAgents
 
 UP, RIGHT, DOWN, LEFT = range(4)
 PZ_ENVS = ["HoleyGrid", "HoleyGrid_2a", "HoleyGrid_4a", "Maze7", "Mazes7"]
@@ -866,6 +867,44 @@ def test_the_made_envs_spec_recreates_it_with_its_limit():
 
 def test_maze_family_limit_follows_the_size_and_max_episode_steps_overrides_it():
     env = gymnasium.make("crop_marl/Mazes-v0", size=21, pool_size=3)
-    assert env.unwrapped.core.max_steps == 300 and env.spec.max_episode_steps is None
+    assert env.unwrapped.core.max_steps == 300 and env.spec.max_episode_steps == 300
+    assert gymnasium.make("crop_marl/Mazes-v0", size=9).spec.max_episode_steps == 100
+    assert gymnasium.make(env.spec).spec.max_episode_steps == 300  # the spec recreates it
     env = gymnasium.make("crop_marl/Mazes-v0", size=21, pool_size=3, max_episode_steps=40)
     assert _episode_end(env)[:3] == (40, False, True)
+
+
+def test_keep_ended_agents_holds_an_ended_agent_until_the_episode_ends() -> None:
+    """agent_0 falls into the hole beside it at once; agent_1 plays on. Wrapped, agent_0 stays in
+    every step's dicts with a zero observation, reward 0 and terminated, and the rewards that
+    matter are the env's own."""
+    plain = crop_marl.parallel_env("HoleyGrid_2a", observation="radius")
+    wrapped = KeepEndedAgents(crop_marl.parallel_env("HoleyGrid_2a", observation="radius"))
+    plain.reset(seed=0)
+    wrapped.reset(seed=0)
+    assert wrapped.state().shape == plain.state().shape == (3, 7, 9)
+    # agent_0 at (1, 1): right twice reaches the hole at (1, 3); agent_1 walks right meanwhile
+    script = [(1, 1), (1, 1), (0, 1), (0, 1)]
+    for t, (a0, a1) in enumerate(script):
+        actions = {"agent_0": a0, "agent_1": a1}
+        obs_p, rew_p, _, _, _ = plain.step({a: actions[a] for a in plain.agents})
+        obs_w, rew_w, term_w, trunc_w, _ = wrapped.step(actions)  # agent_0's is ignored
+        assert set(obs_w) == {"agent_0", "agent_1"} == set(wrapped.agents)
+        assert rew_w["agent_1"] == rew_p["agent_1"]
+        np.testing.assert_array_equal(obs_w["agent_1"], obs_p["agent_1"])
+        if t == 1:  # the step into the hole: the env's own last step of agent_0
+            assert rew_w["agent_0"] == rew_p["agent_0"] == -51 and term_w["agent_0"]
+        if t > 1:
+            assert rew_w["agent_0"] == 0 and term_w["agent_0"] and not trunc_w["agent_0"]
+            assert not obs_w["agent_0"].any() and obs_w["agent_0"].dtype == np.int8
+    assert plain.agents == ["agent_1"]
+
+
+def test_keep_ended_agents_ends_the_episode_with_its_last_agent() -> None:
+    env = KeepEndedAgents(crop_marl.parallel_env("HoleyGrid_2a", max_steps=5))
+    env.reset(seed=0)
+    steps = 0
+    while env.agents:
+        _, _, term, trunc, _ = env.step({a: 2 for a in env.agents})  # down: no hole, no goal
+        steps += 1
+    assert steps == 5 and all(trunc.values()) and not any(term.values())

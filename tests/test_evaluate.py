@@ -22,8 +22,8 @@ import torch
 from conftest import bfs_actions
 
 import crop_marl.rl.evaluate as evaluate
-from crop_marl.env.parallel_env import GridParallelEnv
-from crop_marl.env.registry import Protocol, get_spec
+from crop_marl.gridworld.parallel_env import GridParallelEnv
+from crop_marl.gridworld.registry import Protocol, get_spec
 from crop_marl.rl.evaluate import EvalResult, run_episodes, sb3_policy
 
 UP, RIGHT, DOWN, LEFT = range(4)

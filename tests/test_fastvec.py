@@ -10,8 +10,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from crop_marl.rl.config import RunConfig
 from crop_marl.rl.fastvec import NativeVecEnv
-from crop_marl.rl.train import RunConfig, train
+from crop_marl.rl.train import train
 from crop_marl.rl.vec import BACKENDS, TeamMonitor, make_vec_env
 
 

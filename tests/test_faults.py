@@ -26,7 +26,8 @@ import pytest
 
 from crop_marl.cli import main
 from crop_marl.experiments.report import build_report
-from crop_marl.rl.train import RunConfig, load_run, train
+from crop_marl.rl.config import RunConfig
+from crop_marl.rl.train import load_run, train
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_ARGS = [
@@ -171,7 +172,7 @@ def test_exact_out_on_an_empty_folder_or_a_previous_run_trains(tmp_path: Path) -
 def test_train_honours_the_lock_a_sweep_worker_holds(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from crop_marl.experiments.sweep import RunLock
+    from crop_marl.rl.rundir import RunLock
 
     run_dir = tmp_path / "HoleyGrid" / "HoleyGrid__full-ppo__s0"
     run_dir.mkdir(parents=True)
@@ -189,7 +190,7 @@ def test_train_honours_the_lock_a_sweep_worker_holds(
 
 
 def test_a_sweep_never_replaces_a_folder_with_files_it_did_not_write(tmp_path: Path) -> None:
-    from crop_marl.experiments.sweep import _pack, install
+    from crop_marl.experiments.sweep_ray import _pack, install
 
     src = tmp_path / "src"
     src.mkdir()
@@ -409,7 +410,8 @@ def test_a_sweep_worker_that_cannot_write_error_txt_still_reports(
 ) -> None:
     import signal
 
-    import crop_marl.experiments.sweep as sweep
+    import crop_marl.experiments.sweep_jobs as jobs
+    import crop_marl.experiments.sweep_local as sweep_local
     import crop_marl.rl.train as train_module
 
     def full(*args, **kwargs):
@@ -426,10 +428,10 @@ def test_a_sweep_worker_that_cannot_write_error_txt_still_reports(
     previous = signal.getsignal(signal.SIGINT)
     try:
         with pytest.raises(SystemExit) as exit_:
-            sweep._local_worker(RunConfig(**TINY), str(tmp_path / "r"), Pipe())
+            sweep_local._local_worker(RunConfig(**TINY), str(tmp_path / "r"), Pipe())
     finally:
         signal.signal(signal.SIGINT, previous)
-    assert exit_.value.code == sweep.EXIT_FAILED
+    assert exit_.value.code == jobs.EXIT_FAILED
     assert sent and "No space left on device" in sent[0]["line"] and sent[0]["stops_sweep"]
     assert "error.txt not written" in sent[0]["note"]
 
@@ -437,7 +439,8 @@ def test_a_sweep_worker_that_cannot_write_error_txt_still_reports(
 def test_a_sweep_worker_writes_nothing_into_a_folder_that_is_not_a_runs(tmp_path: Path) -> None:
     import signal
 
-    import crop_marl.experiments.sweep as sweep
+    import crop_marl.experiments.sweep_jobs as jobs
+    import crop_marl.experiments.sweep_local as sweep_local
 
     run_dir = tmp_path / "HoleyGrid" / "HoleyGrid__full-ppo__s0"
     run_dir.mkdir(parents=True)
@@ -451,10 +454,10 @@ def test_a_sweep_worker_writes_nothing_into_a_folder_that_is_not_a_runs(tmp_path
     previous = signal.getsignal(signal.SIGINT)
     try:
         with pytest.raises(SystemExit) as exit_:
-            sweep._local_worker(RunConfig(**TINY), str(run_dir), Pipe())
+            sweep_local._local_worker(RunConfig(**TINY), str(run_dir), Pipe())
     finally:
         signal.signal(signal.SIGINT, previous)
-    assert exit_.value.code == sweep.EXIT_FAILED
+    assert exit_.value.code == jobs.EXIT_FAILED
     assert "refusing to replace" in sent[0]["line"] and not sent[0]["stops_sweep"]
     assert [p.name for p in run_dir.iterdir()] == ["thesis.tex"]
 
@@ -641,8 +644,8 @@ def test_a_binary_layout_file_is_named(tmp_path: Path, capsys: pytest.CaptureFix
 
 
 def test_a_101x101_layout_is_ready_in_well_under_a_second(tmp_path: Path) -> None:
-    from crop_marl.env.generate import dfs_maze
-    from crop_marl.env.parallel_env import GridParallelEnv
+    from crop_marl.gridworld.generate import dfs_maze
+    from crop_marl.gridworld.parallel_env import GridParallelEnv
 
     maze = dfs_maze(101, np.random.default_rng(0))
     layout = tmp_path / "maze101.txt"
@@ -766,7 +769,8 @@ def test_a_failed_write_leaves_no_temporary_file(
 
 @pytest.mark.skipif(os.name != "posix", reason="flock")
 def test_ray_task_temp_folders_left_by_killed_tasks_are_removed(tmp_path: Path) -> None:
-    from crop_marl.experiments.sweep import TEMP_PREFIX, _remove_stale_temp
+    from crop_marl.experiments.sweep_jobs import TEMP_PREFIX
+    from crop_marl.experiments.sweep_ray import _remove_stale_temp
     from crop_marl.rl.rundir import RunLock
 
     dead, live, other = (

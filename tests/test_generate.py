@@ -1,5 +1,6 @@
-"""crop_marl.env.generate: the maze generators, the pools built from them, and the Procgen-style
-maze family ``Mazes`` (any size, pool size, seed, generator; a fresh maze at every reset)."""
+"""crop_marl.gridworld.generate: the maze generators, the pools built from them, and the
+Procgen-style maze family ``Mazes`` (any size, pool size, seed, generator; a fresh maze at every
+reset)."""
 
 from __future__ import annotations
 
@@ -13,9 +14,9 @@ import numpy as np
 import pytest
 
 import crop_marl
-from crop_marl.env.generate import dfs_maze, maze_pool, paper_maze, wilson_maze
-from crop_marl.env.grid import FIELD, GOAL, WALL, optimal_return, parse_layout, shortest_path
-from crop_marl.env.registry import declared_threshold, entry, get_spec, maze_max_steps
+from crop_marl.gridworld.generate import dfs_maze, maze_pool, paper_maze, wilson_maze
+from crop_marl.gridworld.grid import FIELD, GOAL, WALL, optimal_return, parse_layout, shortest_path
+from crop_marl.gridworld.registry import declared_threshold, entry, get_spec, maze_max_steps
 
 POOLS = {7: "Mazes7", 9: "Mazes9", 11: "Mazes11", 13: "Mazes13", 15: "Mazes15"}
 DISTINCT = {7: "DistinctMazes7", 9: "DistinctMazes9", 11: "DistinctMazes11"}
@@ -143,7 +144,7 @@ def test_distinct_option_of_maze_pool():
 
 def test_impossible_distinct_pool_fails_clearly():
     # a 5x5 maze's 2x2 cell grid has only 4 spanning trees
-    with pytest.raises(ValueError, match=r"could only find 4 .*5x5.*'wilson'.*100 requested"):
+    with pytest.raises(ValueError, match=r"100 distinct 5x5 .*'wilson'.*only 4 "):
         maze_pool(5, 100, distinct=True, generator="wilson")
     assert len(set(maze_pool(5, 4, distinct=True, generator="wilson"))) == 4
 
@@ -281,10 +282,10 @@ def test_two_agents_in_fresh_mazes():
 @pytest.mark.parametrize(
     ("options", "pattern"),
     [
-        ({"size": 8}, r"maze size must be an odd integer >= 5, got 8"),
+        ({"size": 8}, r"maze size must be an odd integer >= 5 and <= 101 \(.*\), got 8"),
         ({"pool_size": -1}, r"pool_size must be in \[0, 100000\], got -1"),
         ({"pool_size": 2.5}, r"pool_size must be an integer >= 0, got 2.5"),
-        ({"pool_seed": "7"}, r"pool_seed must be an integer, got '7'"),
+        ({"pool_seed": "7"}, r"pool_seed must be an integer >= 0 \(generator 'dfs'\), got '7'"),
         (
             {"generator": "prim"},
             r"generator must be one of \('paper', 'dfs', 'wilson'\), got 'prim'",
@@ -315,7 +316,7 @@ def test_the_familys_step_limit_rule_gives_the_registrys_limits(size):
 def test_import_builds_no_pool_and_registers_declared_thresholds():
     code = (
         "import crop_marl, gymnasium\n"
-        "from crop_marl.env import generate\n"
+        "from crop_marl.gridworld import generate\n"
         "print(generate.maze_pool.cache_info().currsize)\n"
         "print(gymnasium.spec('crop_marl/Mazes7-v0').reward_threshold)\n"
     )

@@ -1,4 +1,4 @@
-"""crop_marl.env.grid: cell codes, actions, layout parsing and validation, shortest paths."""
+"""crop_marl.gridworld.grid: cell codes, actions, layout parsing and validation, shortest paths."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import pytest
 from conftest import OPTIMAL_RETURNS, PAPER_LAYOUTS
 
 import crop_marl
-from crop_marl.env import grid
-from crop_marl.env.grid import (
+from crop_marl.gridworld import grid
+from crop_marl.gridworld.grid import (
     LayoutError,
     extra_starts,
     free_cells,
@@ -21,7 +21,7 @@ from crop_marl.env.grid import (
     parse_layout,
     shortest_path,
 )
-from crop_marl.env.registry import get_spec
+from crop_marl.gridworld.registry import get_spec
 
 HOLEY = "\n".join(PAPER_LAYOUTS["HoleyGrid"])
 ROOT = Path(__file__).resolve().parents[1]

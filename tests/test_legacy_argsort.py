@@ -14,9 +14,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from crop_marl.env.crop import HOLEY_OBJECTS, Object, object_offsets
-from crop_marl.env.grid import AGENT, parse_layout
-from crop_marl.env.legacy_argsort import _heap_sort, legacy_argsort
+from crop_marl.gridworld.crop import HOLEY_OBJECTS, Object, object_offsets
+from crop_marl.gridworld.grid import AGENT, parse_layout
+from crop_marl.gridworld.legacy_argsort import _heap_sort, legacy_argsort
 
 CASES = json.loads((Path(__file__).parent / "data" / "legacy_argsort_cases.json").read_text())
 

@@ -6,7 +6,8 @@ import json
 
 import pytest
 
-from crop_marl.rl.train import RunConfig, evaluate_run, train
+from crop_marl.rl.config import RunConfig
+from crop_marl.rl.train import evaluate_run, train
 
 
 @pytest.mark.slow

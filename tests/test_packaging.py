@@ -14,6 +14,39 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 
+# The third-party checkers a new user runs first, on the base install (no pygame): Gymnasium's
+# check_env on every registered id (no skip flags, every advertised render mode), PettingZoo's
+# render_test on the AEC env and on the Parallel env through PettingZoo's own conversion, and
+# max_cycles_test on layouts where no agent can end within its 4 random steps.
+BASE_CHECKS = """
+import functools, types, warnings
+import gymnasium
+from gymnasium.utils.env_checker import check_env
+from pettingzoo.test import max_cycles_test, render_test
+from pettingzoo.utils.conversions import parallel_to_aec
+import crop_marl
+
+warnings.filterwarnings("ignore", "The observation contains negative numbers")
+for env_id in crop_marl.GYM_IDS:
+    for observation in ("full", "radius", "object"):
+        check_env(gymnasium.make(env_id, observation=observation).unwrapped)
+print("check_env", len(crop_marl.GYM_IDS), "ids")
+for name in ("HoleyGrid", "HoleyGrid_2a", "HoleyGrid_4a", "Mazes7", "Maze15"):
+    render_test(lambda render_mode=None: crop_marl.env(name, render_mode=render_mode))
+    render_test(
+        lambda render_mode=None: parallel_to_aec(
+            crop_marl.parallel_env(name, render_mode=render_mode)
+        )
+    )
+print("render_test", crop_marl.parallel_env("HoleyGrid").metadata["render_modes"])
+for name, options in (("Maze11", {}), ("Maze15", {"n_agents": 3})):
+    max_cycles_test(types.SimpleNamespace(
+        parallel_env=functools.partial(crop_marl.parallel_env, name, **options),
+        env=functools.partial(crop_marl.env, name, **options),
+    ))
+print("max_cycles_test passed")
+"""
+
 
 @pytest.mark.slow
 def test_wheel_ships_every_layout_and_the_registry(tmp_path):
@@ -68,7 +101,8 @@ def test_wheel_ships_the_experiment_specs(tmp_path):
 @pytest.mark.slow
 def test_plain_install_is_the_environment_suite_without_torch(tmp_path):
     """A fresh venv, ``pip install .`` (not editable): no torch, SB3, supersuit or matplotlib; the
-    env quickstart runs; ``crop-marl envs`` works; a training command names its extra."""
+    env quickstart runs; ``crop-marl envs`` works; a training command names its extra; Gymnasium's
+    and PettingZoo's checkers pass (:data:`BASE_CHECKS`)."""
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
     python = venv / "bin" / "python"
@@ -107,3 +141,8 @@ def test_plain_install_is_the_environment_suite_without_torch(tmp_path):
         "crop-marl train needs the training extra: pip install 'crop-marl[train]'"
     )
     assert run(str(script), "--version").stdout.startswith("crop-marl ")
+    checks = run(str(python), "-c", BASE_CHECKS)
+    assert checks.returncode == 0, checks.stderr
+    assert "check_env 18 ids" in checks.stdout
+    assert "render_test ['ansi', 'rgb_array']" in checks.stdout  # no pygame: no "human"
+    assert "max_cycles_test passed" in checks.stdout

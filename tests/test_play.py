@@ -11,8 +11,8 @@ import pytest
 
 import crop_marl
 from crop_marl.cli import main
-from crop_marl.env import render
-from crop_marl.env.play import KeyboardGame, play
+from crop_marl.gridworld import render
+from crop_marl.gridworld.play import KeyboardGame, play
 
 pygame = pytest.importorskip("pygame", reason="the human extra (pygame) is not installed")
 

@@ -10,19 +10,28 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import crop_marl
-from crop_marl.env.crop import (
+from crop_marl.gridworld.crop import (
     TIE_RULES,
     Action,
     Object,
     Radius,
     action,
     full_space,
-    make_observation,
     object_offsets,
     radius,
 )
-from crop_marl.env.grid import AGENT, FIELD, GOAL, HOLE, OTHER, WALL, LayoutError, parse_layout
-from crop_marl.env.registry import EnvSpec
+from crop_marl.gridworld.grid import (
+    AGENT,
+    FIELD,
+    GOAL,
+    HOLE,
+    OTHER,
+    WALL,
+    LayoutError,
+    parse_layout,
+)
+from crop_marl.gridworld.observations import make_observation
+from crop_marl.gridworld.registry import EnvSpec
 
 SETTINGS = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

@@ -13,11 +13,12 @@ from conftest import PAPER_A2C
 from stable_baselines3 import A2C
 
 from crop_marl import parallel_env
-from crop_marl.env.crop import Object, object_offsets
-from crop_marl.env.grid import FIELD, GOAL, WALL
 from crop_marl.experiments.sweep_spec import SpecError, load_spec
+from crop_marl.gridworld.crop import Object, object_offsets
+from crop_marl.gridworld.grid import FIELD, GOAL, WALL
+from crop_marl.rl.config import RunConfig
 from crop_marl.rl.schedules import LinearSchedule, parse_schedule, resolve
-from crop_marl.rl.train import RunConfig, load_run, train
+from crop_marl.rl.train import load_run, train
 from crop_marl.rl.vec import make_vec_env
 
 SPECS = Path(__file__).parent.parent / "examples" / "specs"

@@ -25,13 +25,9 @@ from crop_marl.experiments.reference import (
     compare_final,
     curve_gap,
 )
-from crop_marl.experiments.report import (
-    build_report,
-    methods_section,
-    observation_parts,
-    software_line,
-    target_threshold,
-)
+from crop_marl.experiments.report import build_report
+from crop_marl.experiments.report_runs import observation_parts, target_threshold
+from crop_marl.experiments.report_tables import methods_section, software_line
 from crop_marl.experiments.results import (
     RunData,
     clopper_pearson,
@@ -44,7 +40,8 @@ from crop_marl.experiments.results import (
     step_grid,
     t_critical,
 )
-from crop_marl.rl.train import RunConfig, train
+from crop_marl.rl.config import RunConfig
+from crop_marl.rl.train import train
 
 TINY = dict(
     env="HoleyGrid",
@@ -271,7 +268,7 @@ def test_rliable_statistics_when_it_is_installed(sweep_dir, monkeypatch):
     import sys
     import types
 
-    from crop_marl.experiments.report import rliable_section
+    from crop_marl.experiments.report_rliable import rliable_section
     from crop_marl.experiments.results import group
 
     calls = []
@@ -472,7 +469,7 @@ def test_real_rliable_intervals_are_the_same_whatever_numpys_global_state(tmp_pa
     """rliable 1.2 resamples with numpy's global generator, ignoring its random_state: the
     report seeds that generator for each estimate and puts it back."""
     pytest.importorskip("rliable")
-    from crop_marl.experiments.report import rliable_section
+    from crop_marl.experiments.report_rliable import rliable_section
 
     finals = np.random.default_rng(3).normal(0.0, 20.0, size=(2, 8))
     methods = {
@@ -497,7 +494,7 @@ def test_real_rliable_intervals_are_the_same_whatever_numpys_global_state(tmp_pa
 
 def test_real_rliable_draws_iqm_and_probability_of_improvement(sweep_dir, tmp_path):
     pytest.importorskip("rliable")
-    from crop_marl.experiments.report import rliable_section
+    from crop_marl.experiments.report_rliable import rliable_section
     from crop_marl.experiments.results import group
 
     runs, _ = load_runs(sweep_dir)

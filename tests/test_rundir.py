@@ -9,12 +9,10 @@ from pathlib import Path
 
 import pytest
 
+from crop_marl.rl.checks import MAX_NAME, check_name, check_path
 from crop_marl.rl.rundir import (
-    MAX_NAME,
     RunDir,
     RunDirError,
-    check_name,
-    check_path,
     fills_the_disk,
     fs_error_line,
     write_atomic,

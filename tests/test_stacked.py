@@ -16,6 +16,7 @@ import torch
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.utils import obs_as_tensor
 
+from crop_marl.rl.algorithms import fast_torch_kwargs
 from crop_marl.rl.stacked import (
     A2CSettings,
     PPOSettings,
@@ -29,7 +30,6 @@ from crop_marl.rl.stacked import (
     ppo_update,
     with_ones,
 )
-from crop_marl.rl.train import fast_torch_kwargs
 from crop_marl.rl.vec import make_vec_env
 
 PERM_SEED = 123

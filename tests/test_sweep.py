@@ -19,11 +19,13 @@ from pathlib import Path
 import pytest
 
 from crop_marl.cli import main
-from crop_marl.env.registry import get_spec
 from crop_marl.experiments.results import read_metrics
-from crop_marl.experiments.sweep import RunLock, install, run_sweep, select
+from crop_marl.experiments.sweep import run_sweep
+from crop_marl.experiments.sweep_jobs import select
+from crop_marl.experiments.sweep_ray import install
 from crop_marl.experiments.sweep_spec import SpecError, load_spec, parse_spec
-from crop_marl.rl.train import is_finished
+from crop_marl.gridworld.registry import get_spec
+from crop_marl.rl.rundir import RunLock, is_finished
 
 ROOT = Path(__file__).resolve().parents[1]
 SPECS = ROOT / "examples" / "specs"
@@ -190,7 +192,7 @@ hyperparams = { n_steps = 5 }
         ),
         (
             BASE.replace('observation = "full"', 'observation = "full"\nalgo = "dqn"'),
-            r"\[\[method\]\] #1, key 'algo': expected one of ppo, a2c, got 'dqn'",
+            r"\[\[method\]\] #1, key 'algo': expected one of ppo, a2c, mappo, got 'dqn'",
         ),
         (
             BASE.replace('observation = "radius"', 'observation = "radar"'),
@@ -261,7 +263,7 @@ def test_parse_spec_takes_the_tables_as_a_dict():
     spec = parse_spec(
         {
             "seeds": [4],
-            "experiment": [{"env": "HoleyGrid", "steps": 100}],
+            "experiment": [{"env": "HoleyGrid", "steps": 8192}],  # one rollout: 2,048 x 4
             "method": [{"observation": {"type": "object", "eta": 2}}],
         },
         "inline",
@@ -297,7 +299,7 @@ def test_run_lock_is_exclusive_until_released(tmp_path):
 
 
 def test_install_moves_a_packed_run_into_place_in_one_step(tmp_path):
-    from crop_marl.experiments.sweep import _pack
+    from crop_marl.experiments.sweep_ray import _pack
 
     src = tmp_path / "src"
     src.mkdir()

@@ -20,21 +20,14 @@ from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.logger import Logger
 
 import crop_marl.rl.rundir as rundir_module
-from crop_marl.env.crop import make_observation
-from crop_marl.env.registry import get_spec
-from crop_marl.rl.train import (
-    EvalTarget,
-    ProtocolEval,
-    RunConfig,
-    distribution_checks,
-    evaluate_run,
-    fast_torch_kwargs,
-    fast_torch_learning,
-    is_finished,
-    load_run,
-    resolve_target,
-    train,
-)
+from crop_marl.gridworld.observations import make_observation
+from crop_marl.gridworld.registry import get_spec
+from crop_marl.rl.algorithms import distribution_checks, fast_torch_kwargs, fast_torch_learning
+from crop_marl.rl.config import EvalTarget, RunConfig
+from crop_marl.rl.protocol import ProtocolEval
+from crop_marl.rl.rundir import is_finished
+from crop_marl.rl.targets import resolve_target
+from crop_marl.rl.train import evaluate_run, load_run, train
 from crop_marl.rl.vec import make_vec_env
 
 TINY = {"n_envs": 2, "hyperparams": {"n_steps": 256}}  # 512 SB3 steps a rollout

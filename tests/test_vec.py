@@ -29,7 +29,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecMonitor
 
 import crop_marl
-from crop_marl.env.parallel_env import GridParallelEnv
+from crop_marl.gridworld.parallel_env import GridParallelEnv
 from crop_marl.rl.evaluate import run_episodes
 from crop_marl.rl.seeding import ResetSeeds
 from crop_marl.rl.vec import KeepEndedAgents, SeededSB3VecEnv, TeamMonitor, make_vec_env

@@ -9,9 +9,9 @@ import pytest
 from PIL import Image
 
 from crop_marl.cli import main
-from crop_marl.env.engine import GridWorld
-from crop_marl.env.registry import get_spec
-from crop_marl.env.render import AGENT_COLOURS, ID_COLOUR, TILE, frame
+from crop_marl.gridworld.engine import GridWorld
+from crop_marl.gridworld.registry import get_spec
+from crop_marl.gridworld.render import AGENT_COLOURS, ID_COLOUR, TILE, frame
 from crop_marl.rl.evaluate import run_episodes
 from crop_marl.rl.video import HOLD_FRAMES, EpisodeRecorder, check_video_path, write_video
 

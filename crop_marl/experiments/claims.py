@@ -15,6 +15,11 @@ How each claim is made precise (the thresholds are the constants below):
   is noted beside the verdict.
 - "Final" is the mean over seeds of each run's last evaluation; "steps to 40" is the median over
   seeds of the first evaluation step with Validation Return >= 40 (never counts as infinite).
+- A verdict comes with how firmly the seeds back it (:func:`held_share`): the share of
+  :data:`RESAMPLES` bootstrap resamples of the seeds (with replacement, each method's seeds of
+  the experiment drawn on their own, a generator seeded per claim) in which the claim holds. A
+  share near 0 or 1 is a verdict other seeds would repeat; one in between is a coin toss over
+  seeds, which another machine's rounding may toss either way.
 """
 
 from __future__ import annotations
@@ -70,6 +75,11 @@ C8_VALIDATION_BAR = -50.0
 C8_RADIUS_EVAL_MIN = 10.0
 """C8 "≈ 20 Evaluation": Radius's final Maze11 Evaluation Return at least this."""
 
+RESAMPLES = 1000
+"""Bootstrap resamples of the seeds behind each verdict's share (:func:`held_share`)."""
+RESAMPLE_SEED = 0
+"""Seeds the resampling (with the claim's number), so a report made twice gives the same shares."""
+
 PAPER_BUDGETS = {"HoleyGrid": 1_000_000, "Mazes7": 200_000, "Maze11": 150_000, "Mazes11": 300_000}
 
 
@@ -86,6 +96,8 @@ class ClaimResult:
         values: the measured numbers by name (e.g. ``"radius-ppo"``), for tests and tables.
         experiment: the experiment it was checked on.
         notes: caveats (a budget other than the paper's, few seeds, missing optional methods).
+        held_share: the share of seed resamples in which the claim holds (:func:`held_share`);
+            None when not run or not resampled.
     """
 
     id: str
@@ -98,6 +110,7 @@ class ClaimResult:
     values: dict[str, float] = field(default_factory=dict)
     experiment: str | None = None
     notes: list[str] = field(default_factory=list)
+    held_share: float | None = None
 
 
 Methods = dict[str, list[RunData]]
@@ -302,8 +315,33 @@ def find_experiment(
     return name, grouped[name]
 
 
-def check(claim: Claim, runs: Iterable[RunData]) -> ClaimResult:
-    """One claim over ``runs`` (only finished runs count)."""
+def held_share(
+    claim: Claim,
+    methods: Methods,
+    resamples: int | None = None,
+    seed: int = RESAMPLE_SEED,
+) -> float:
+    """The share of ``resamples`` bootstrap resamples of the seeds in which ``claim`` holds.
+
+    Each resample draws, for each method of the experiment on its own, as many runs as it has,
+    with replacement, and judges the claim on them as :func:`check` does. The generator is seeded
+    with ``(seed, claim number)``, so the share is the same each time and one claim's does not
+    depend on which others are checked. ``resamples`` None: :data:`RESAMPLES`.
+    """
+    resamples = RESAMPLES if resamples is None else resamples
+    number = int(claim.id.lstrip("C")) if claim.id.lstrip("C").isdigit() else 0
+    rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, number])))
+    held = 0
+    for _ in range(resamples):
+        drawn = {m: [rs[i] for i in rng.integers(0, len(rs), len(rs))] for m, rs in methods.items()}
+        scratch = ClaimResult(claim.id, claim.setting, claim.paper, claim.rule, claim.paper_numbers)
+        held += bool(claim.judge(drawn, claim.eval_env, scratch))
+    return held / resamples
+
+
+def check(claim: Claim, runs: Iterable[RunData], resamples: int | None = None) -> ClaimResult:
+    """One claim over ``runs`` (only finished runs count), with its verdict's share of seed
+    resamples (:func:`held_share`; ``resamples`` None: :data:`RESAMPLES`, 0: none)."""
     res = ClaimResult(claim.id, claim.setting, claim.paper, claim.rule, claim.paper_numbers)
     grouped = group(r for r in runs if r.finished)
     found = find_experiment(grouped, claim.env, claim.eval_env)
@@ -316,6 +354,8 @@ def check(claim: Claim, runs: Iterable[RunData]) -> ClaimResult:
         res.measured = f"no finished runs of {', '.join(missing)} in {res.experiment}"
         return res
     res.status = HELD if claim.judge(methods, claim.eval_env, res) else NOT_HELD
+    if resamples is None or resamples > 0:
+        res.held_share = held_share(claim, methods, resamples)
     budget = max(r.budget for rs in methods.values() for r in rs)
     paper_budget = PAPER_BUDGETS.get(claim.env)
     if paper_budget and budget != paper_budget:
@@ -327,7 +367,7 @@ def check(claim: Claim, runs: Iterable[RunData]) -> ClaimResult:
     return res
 
 
-def check_all(runs: Iterable[RunData]) -> list[ClaimResult]:
-    """Every claim of :data:`CLAIMS` over ``runs``."""
+def check_all(runs: Iterable[RunData], resamples: int | None = None) -> list[ClaimResult]:
+    """Every claim of :data:`CLAIMS` over ``runs`` (``resamples``: see :func:`check`)."""
     runs = list(runs)
-    return [check(claim, runs) for claim in CLAIMS]
+    return [check(claim, runs, resamples) for claim in CLAIMS]

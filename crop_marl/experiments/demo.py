@@ -9,9 +9,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..rl.config import RunConfig
 from ..rl.evaluate import sb3_policy
 from ..rl.heatmap import action_map, save_action_maps
-from ..rl.train import RunConfig, evaluate_run, load_run, resolve_target, train
+from ..rl.targets import resolve_target
+from ..rl.train import evaluate_run, load_run, train
 
 METHODS = (("radius", "Radius CROP"), ("full", "Full Observation"))
 SHIFT = "HoleyGridShift"

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..env.registry import get_spec
+from ..gridworld.registry import get_spec
 from ..rl.rundir import RunDir
 from ..rl.rundir import read_metrics as read_metrics  # re-exported: the file format is RunDir's
 
@@ -124,7 +124,7 @@ class RunData:
         stop: its early-stop return (None: no early stop).
         eval_labels: the evaluating envs it was evaluated on, in order.
         observation: the observation's description (``object(eta=1,objects=...)``).
-        observation_params: the training observation as data (``crop.observation_params``);
+        observation_params: the training observation as data (``observations.observation_params``);
             None for runs written before config.json recorded it.
         targets: label → what config.json recorded about each env the run is evaluated on
             (``validation`` included: env, threshold, episodes, ...); empty for older runs.
@@ -314,7 +314,7 @@ def find_run_dirs(root: str | Path) -> list[tuple[str, Path]]:
     root = Path(root)
     found: list[tuple[str, Path]] = []
     for child in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
-        if (child / "config.json").is_file():
+        if RunDir(child).config_file.is_file():
             try:
                 env = RunDir(child).read_config()["config"]["env"]
             except (OSError, ValueError):  # load_runs names it when it reads it
@@ -322,7 +322,7 @@ def find_run_dirs(root: str | Path) -> list[tuple[str, Path]]:
             found.append((Path(env).stem, child))
             continue
         for run in sorted(p for p in child.iterdir() if p.is_dir() and not p.name.startswith(".")):
-            if (run / "config.json").is_file():
+            if RunDir(run).config_file.is_file():
                 found.append((child.name, run))
     return found
 

@@ -43,11 +43,11 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from ..env.engine import STEP_LIMITS
-from ..env.registry import get_spec
-from ..rl.choices import ALGOS, EVAL_TIMINGS, TRAINERS
-from ..rl.rundir import check_name, finite
-from ..rl.train import MAX_SEED, RunConfig
+from ..gridworld.engine import STEP_LIMITS
+from ..gridworld.registry import get_spec
+from ..rl.checks import check_name, finite
+from ..rl.choices import ALGO_CHOICES, CRITICS, DETERMINISTIC, EVAL_TIMINGS, TRAINERS
+from ..rl.config import MAX_SEED, RunConfig
 
 TOP_KEYS = frozenset({"name", "description", "seeds", "defaults", "experiment", "method"})
 SHARED_KEYS = frozenset(
@@ -108,8 +108,8 @@ class SweepSpec:
 
         Args:
             seeds: use seeds 0..seeds-1 instead of the spec's.
-            steps_scale: multiply every run's step budget (rounded, at least 1); evaluation
-                spacing and early stopping are unchanged.
+            steps_scale: multiply every run's step budget (rounded; a budget below one
+                rollout is refused); evaluation spacing and early stopping are unchanged.
 
         Raises:
             SpecError: a bad ``seeds``/``steps_scale``, or a config RunConfig rejects.
@@ -137,6 +137,14 @@ class SweepSpec:
                     method = methods[method_name]
                     config = _config(self.defaults, exp, method, seed)
                     config.steps = max(1, round(config.steps * steps_scale))
+                    if steps_scale != 1:
+                        try:
+                            config.check_budget(config.n_agents or get_spec(config.env).n_agents)
+                        except ValueError as err:
+                            raise SpecError(
+                                f"{self.source}: --steps-scale {steps_scale:g}: "
+                                f"{exp['name']}/{config.run_name}: {err}"
+                            ) from None
                     runs.append(PlannedRun(exp["name"], method_name, config))
         return runs
 
@@ -318,10 +326,13 @@ _CHECKS: dict[str, tuple[Callable[[Any], bool], str]] = {
         'a list of env names (e.g. ["Maze7", "HoleyGrid:n_agents=4"])',
     ),
     "hyperparams": (lambda v: isinstance(v, dict), "a table of SB3 keyword arguments"),
-    "algo": (lambda v: v in ALGOS, f"one of {', '.join(ALGOS)}"),
+    "algo": (lambda v: v in ALGO_CHOICES, f"one of {', '.join(ALGO_CHOICES)}"),
+    "critic": (lambda v: v in CRITICS, f"one of {', '.join(CRITICS)}"),
+    "shared_parameters": (lambda v: isinstance(v, bool), "true or false"),
     "step_limit": (lambda v: v in STEP_LIMITS, f"one of {', '.join(STEP_LIMITS)}"),
     "eval_timing": (lambda v: v in EVAL_TIMINGS, f"one of {', '.join(EVAL_TIMINGS)}"),
     "trainer": (lambda v: v in TRAINERS, f"one of {', '.join(TRAINERS)}"),
+    "deterministic": (lambda v: v in DETERMINISTIC, f"one of {', '.join(DETERMINISTIC)}"),
     "env": (lambda v: isinstance(v, str) and bool(v), "a registered env name or a layout file"),
 }
 
@@ -347,7 +358,8 @@ def _method(table: dict[str, Any], index: int, source: str) -> dict[str, Any]:
     _fields(table, source, where)
     out = {"algo": "ppo", **table}
     try:
-        label = RunConfig(observation=out["observation"], algo=out["algo"]).method
+        learning = {k: out[k] for k in ("critic", "shared_parameters") if k in out}
+        label = RunConfig(observation=out["observation"], algo=out["algo"], **learning).method
     except ValueError as err:
         raise SpecError(f"{_where(source, where, 'observation')}: {err}") from None
     out.setdefault("name", label)

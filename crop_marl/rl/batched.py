@@ -8,9 +8,16 @@ several such runs together. What the runs share is stepped as one batch:
   updated by :func:`~crop_marl.rl.stacked.ppo_update` / :func:`~crop_marl.rl.stacked.a2c_update`
   (SB3's ``PPO.train()`` / ``A2C.train()``, tested against them), so a Python-level step costs
   about the same for 8 runs as for 1;
-- **environments**: each run keeps its own seeded native vec env
-  (:class:`~crop_marl.rl.fastvec.NativeVecEnv` under TeamMonitor, what ``--vec native`` trains on);
-  their observations, rewards and dones are gathered into arrays over runs × slots.
+- **environments**: each run's seeded native vec env
+  (:class:`~crop_marl.rl.fastvec.NativeVecEnv` under TeamMonitor, what ``--vec native`` trains on)
+  is reset by SB3 and then stepped, with every other run's, as one batch
+  (:class:`~crop_marl.rl.multivec.MultiRunVecEnv`: one-agent envs with a deterministic
+  observation as numpy arrays over all copies, others run by run), bit for bit what each vec env
+  gives; SB3's episode-info buffer and the timeout bootstrap read only the slots that ended;
+- **rollout forward passes**: on the CPU one numpy pass and one draw per step for every run and
+  slot (:class:`~crop_marl.rl.rollout_policy.RolloutPolicy`, into preallocated buffers; torch's
+  arithmetic up to float32 rounding); ``BatchTrainer(rollout_forward="torch")``, on CUDA, with a
+  critic input of its own or ``deterministic = "portable"``: the stack's torch pass.
 
 Everything else of a run is SB3's own, on an SB3 model built per run exactly as
 :func:`crop_marl.rl.train.train` builds it (same seed, so the same initial parameters): its
@@ -27,15 +34,31 @@ What differs from SB3, by design: action sampling and minibatch shuffles draw fr
 generators), so a run trains the same in a batch of 8 as alone (tested), and its trajectories
 are SB3's in distribution, not draw for draw.
 
+Two learning choices go beyond SB3 (``RunConfig.critic`` and ``RunConfig.shared_parameters``;
+``critic = "observation"`` with shared parameters is the SB3-equivalent trainer above):
+
+- **the critic's input**: ``"state"`` (MAPPO's centralised critic: the env's ``state()`` and the
+  agent's one-hot index) or ``"full"`` (the agent's full observation) gives the stack a value net
+  with its own first layer (``StackedActorCritic(critic_dim=C)``), fed from the native vec env's
+  ``critic_obs``; advantages and the clipped objective stay per slot, that is per agent from its
+  own rewards and ends. The critic exists only in training: model.zip holds the actor (its value
+  net is SB3's initial one, unused), and evaluation uses the actor alone.
+- **separate parameters**: the stack holds one network per (run, agent), network ``s·P + j`` for
+  agent j of run s; each slot's samples go to its agent's network (:meth:`BatchTrainer._to_nets`),
+  which computes GAE and PPO/A2C minibatches from them alone. model.zip is agent 0's model,
+  ``model_agent<j>.zip`` agent j's (:func:`~crop_marl.rl.run_record.save_agent_models`);
+  :meth:`~crop_marl.rl.rundir.RunDir.load_model` reads them into an
+  :class:`~crop_marl.rl.algorithms.AgentModels`, which acts only with that agent count.
+
 Runs train together when :func:`batch_key` agrees (algorithm, observation size, slots per step,
-rollout and minibatch sizes, optimizer, threads); learning rates, clip ranges, loss weights,
+rollout and minibatch sizes, optimizer, threads, critic and its input size, shared parameters
+or the agent count); learning rates, clip ranges, loss weights,
 γ, λ, budgets and early stops may differ per run. :func:`unsupported` says what it refuses.
 """
 
 from __future__ import annotations
 
 import inspect
-import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -51,9 +74,22 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.common.utils import explained_variance
 
-from ..env.core import GridCore
-from . import schedules
+from ..gridworld.core import GridCore
+from . import determinism, schedules
+from .algorithms import (
+    ALGORITHMS,
+    AgentModels,
+    build_model,
+    distribution_checks,
+    fast_torch_kwargs,
+)
+from .batched_options import unsupported
 from .choices import AUTO_CUDA_RUNS, DEVICES
+from .config import RunConfig
+from .multivec import MultiRunVecEnv
+from .protocol import ProtocolEval
+from .rollout_policy import RolloutPolicy
+from .run_record import save_agent_models, save_run, write_run_config
 from .rundir import RunBusy, RunDir, RunLock
 from .stacked import (
     A2CSettings,
@@ -67,91 +103,15 @@ from .stacked import (
     gae,
     ppo_update,
 )
-from .train import (
-    ALGORITHMS,
-    ProtocolEval,
-    ResolvedTarget,
-    RunConfig,
-    distribution_checks,
-    fast_torch_kwargs,
-    resolve_targets,
-    save_run,
-    write_run_config,
-)
+from .targets import ResolvedTarget, resolve_targets
 from .vec import make_vec_env
+
+ROLLOUT_FORWARDS = ("numpy", "torch")
+"""How a CPU rollout evaluates the networks: numpy (:mod:`crop_marl.rl.rollout_policy`, faster)
+or torch (the update's own arithmetic, bit for bit what the batched trainer did before)."""
 
 LOG_INTERVAL = {"ppo": 1, "a2c": 100}
 """SB3's ``learn()`` defaults (what :func:`crop_marl.rl.train.train` calls it with)."""
-
-# hyperparams the batched trainer supports: key → what values (None: any value SB3 accepts)
-_NUMBER = "a number"
-_SCHEDULE = "a number or a schedule"
-_SUPPORTED: dict[str, dict[str, str | None]] = {
-    "common": {
-        "learning_rate": _SCHEDULE,
-        "n_steps": "an integer",
-        "gamma": _NUMBER,
-        "gae_lambda": _NUMBER,
-        "ent_coef": _SCHEDULE,
-        "vf_coef": _NUMBER,
-        "max_grad_norm": _NUMBER,
-        "normalize_advantage": "true or false",
-        "stats_window_size": "an integer",
-        "tensorboard_log": None,  # a run sets its own logger, so SB3 ignores it on both paths
-        "sde_sample_freq": None,  # only read with use_sde
-    },
-    "ppo": {"batch_size": "an integer", "n_epochs": "an integer", "clip_range": _NUMBER},
-    "a2c": {"rms_prop_eps": _NUMBER, "use_rms_prop": "true or false"},
-}
-# keys accepted only at SB3's default (a feature the batched trainer does not implement)
-_DEFAULT_ONLY: dict[str, tuple[Any, ...]] = {
-    "use_sde": (False,),
-    "policy_kwargs": (None, {}),
-    "rollout_buffer_class": (None,),
-    "rollout_buffer_kwargs": (None, {}),
-    "clip_range_vf": (None,),
-    "target_kl": (None,),
-}
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def unsupported(config: RunConfig) -> str | None:
-    """Why the batched trainer cannot train ``config`` (None: it can).
-
-    It trains SB3's ``MlpPolicy`` with PPO or A2C on a ``Discrete`` action space, with the
-    hyperparams in ``_SUPPORTED`` given as plain numbers/booleans (``learning_rate`` and
-    ``ent_coef`` also as :mod:`crop_marl.rl.schedules`); SB3 features it does not implement (gSDE,
-    value clipping, ``target_kl``, custom policies or buffers) are refused.
-    """
-    allowed = {**_SUPPORTED["common"], **_SUPPORTED.get(config.algo, {})}
-    for key, value in sorted(config.hyperparams.items()):
-        if key in _DEFAULT_ONLY:
-            if value not in _DEFAULT_ONLY[key]:
-                return (
-                    f"hyperparam {key}={value!r} is not supported (only SB3's default "
-                    f"{_DEFAULT_ONLY[key][0]!r}); train this run with trainer 'sb3'"
-                )
-            continue
-        if key not in allowed:
-            known = ", ".join(sorted([*allowed, *_DEFAULT_ONLY]))
-            return (
-                f"hyperparam {key!r} is not supported for {config.algo.upper()} "
-                f"(supported: {known}); train this run with trainer 'sb3'"
-            )
-        kind = allowed[key]
-        ok = (
-            kind is None
-            or (kind in (_NUMBER, _SCHEDULE) and _is_number(value))
-            or (kind == _SCHEDULE and schedules.is_schedule(value))
-            or (kind == "an integer" and isinstance(value, int) and not isinstance(value, bool))
-            or (kind == "true or false" and isinstance(value, bool))
-        )
-        if not ok:
-            return f"hyperparam {key} must be {kind} for the batched trainer, got {value!r}"
-    return None
 
 
 def resolved_hyperparams(config: RunConfig) -> dict[str, Any]:
@@ -171,7 +131,21 @@ def batch_key(config: RunConfig) -> tuple[Any, ...]:
     else:
         shared += (bool(hp["use_rms_prop"]), float(hp["rms_prop_eps"]))
     obs_size = int(np.prod(core.observation_space.shape))
-    return (config.algo, obs_size, config.n_envs * core.n_agents, *shared, config.threads)
+    learning = (config.critic, critic_dim(config.critic, core), config.shared_parameters)
+    if not config.shared_parameters:
+        learning += (core.n_agents,)
+    slots = config.n_envs * core.n_agents
+    return (config.algo, obs_size, slots, *shared, config.threads, config.deterministic, *learning)
+
+
+def critic_dim(critic: str, core: GridCore) -> int | None:
+    """The size of the critic's own input (:class:`~crop_marl.rl.fastvec.NativeVecEnv`'s
+    ``critic_obs``): None when the critic reads the observation."""
+    if critic == "state":
+        return int(np.prod(core.state_space.shape)) + core.n_agents
+    if critic == "full":
+        return int(np.prod(core.full_space.shape))
+    return None
 
 
 def resolve_device(device: str, n_runs: int) -> torch.device:
@@ -203,10 +177,17 @@ class BatchRun:
     summary: dict[str, Any] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
     targets: list[ResolvedTarget] = field(default_factory=list)
+    agents: list[Any] = field(default_factory=list)
+    """Separate parameters: agents 1.. 's SB3 models (``model`` is agent 0's)."""
 
     @property
     def total(self) -> int:
         return int(self.model._total_timesteps)
+
+    @property
+    def models(self) -> list[Any]:
+        """The SB3 model of each network the run trains: one, or one per agent."""
+        return [self.model, *self.agents]
 
 
 def make_run(
@@ -222,7 +203,9 @@ def make_run(
         run_dir.prepare()
         targets = resolve_targets(config)
         write_run_config(run_dir, config, targets, trainer_info)
-    venv = make_vec_env(config.env_options(), config.n_envs, config.seed, backend="native")
+    venv = make_vec_env(
+        config.env_options(), config.n_envs, config.seed, backend="native", critic=config.critic
+    )
     kwargs, per_update = schedules.resolve(config.hyperparams, config.steps)
     kwargs = fast_torch_kwargs(config.algo, config.fast_torch, kwargs)  # model.zip's optimizer
     model = ALGORITHMS[config.algo](
@@ -239,7 +222,31 @@ def make_run(
     rng = np.random.default_rng(config.seed)
     run = BatchRun(config, run_dir, model, venv, CallbackList(callbacks), evaluator, rng)
     run.targets = targets
+    if not config.shared_parameters:
+        for j in range(1, venv.venv.n_agents):
+            extra = build_model(config, model.observation_space, model.action_space)
+            _sb3_init(extra.policy, _agent_seed(config.seed, j))
+            run.agents.append(extra)
+        if evaluator is not None:
+            evaluator.acting = AgentModels(run.models)
     return run
+
+
+def _agent_seed(seed: int, index: int) -> int:
+    """A seed for agent ``index``'s (or critic ``index``'s) fresh parameters of a run."""
+    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+
+
+def _sb3_init(policy: Any, seed: int) -> None:
+    """SB3's orthogonal initialisation of an ``MlpPolicy`` (its ``ortho_init`` gains), drawn
+    from torch's generator seeded with ``seed`` (its state restored afterwards)."""
+    from functools import partial
+
+    gains = {policy.mlp_extractor: np.sqrt(2), policy.action_net: 0.01, policy.value_net: 1.0}
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        for module, gain in gains.items():
+            module.apply(partial(policy.init_weights, gain=gain))
 
 
 def _check_model(model: Any, where: str) -> None:
@@ -273,9 +280,14 @@ class BatchTrainer:
         device: where the stacked networks and rollouts live.
     """
 
-    def __init__(self, runs: list[BatchRun], device: torch.device):
+    def __init__(self, runs: list[BatchRun], device: torch.device, rollout_forward: str = "numpy"):
+        if rollout_forward not in ROLLOUT_FORWARDS:
+            raise ValueError(
+                f"rollout_forward must be one of {ROLLOUT_FORWARDS}, got {rollout_forward!r}"
+            )
         self.runs = list(runs)
         self.device = device
+        self.rollout_forward = rollout_forward
         first = runs[0].model
         for r in runs:
             _check_model(r.model, r.config.run_name)
@@ -284,9 +296,19 @@ class BatchTrainer:
         self.slots = int(first.env.num_envs)
         self.obs_shape = tuple(first.observation_space.shape)
         self.obs_dim = int(np.prod(self.obs_shape))
-        self.stack = StackedActorCritic(len(runs), self.obs_dim, int(first.action_space.n), device)
+        native = runs[0].venv.venv
+        # networks per run: one, or one per agent (net s·P + j is agent j of run s)
+        self.P = 1 if runs[0].config.shared_parameters else int(native.n_agents)
+        self.m = self.slots // self.P  # slots per network
+        self.critic_dim = native.critic_dim or None
+        n_actions = int(first.action_space.n)
+        self.stack = StackedActorCritic(
+            len(runs) * self.P, self.obs_dim, n_actions, device, self.critic_dim
+        )
         for s, r in enumerate(runs):
-            self.stack.load_sb3(s, r.model.policy)
+            for j, model in enumerate(r.models):
+                seed = _agent_seed(r.config.seed, 1000 + j)  # a critic's own first layer
+                self.stack.load_sb3(s * self.P + j, model.policy, seed=seed)
         self.optimizer = _optimizer_for(self.stack, first.policy.optimizer)
         self.seconds = {"collect": 0.0, "update": 0.0}  # CPU time of rollouts and updates
         # per run (dim 0), set by train(): the last observations (S, slots, *obs_shape), whether
@@ -294,7 +316,49 @@ class BatchTrainer:
         self.obs = np.zeros((0,), dtype=np.int8)
         self.episode_starts = np.zeros((0,), dtype=np.float32)
         self.dones = np.zeros((0,), dtype=bool)
+        self.critic_obs = np.zeros((0,), dtype=np.int8)  # (S, slots, C) with a critic input
         self._explained: list[float] = []
+
+    # -- runs × slots and networks × their slots ------------------------------------------------
+
+    def _to_nets(self, a: Any, lead: int = 0) -> Any:
+        """(*lead, R, slots, *rest) → (*lead, R·P, slots / P, *rest): slot k·P + j of run s goes
+        to network s·P + j (the identity with shared parameters). numpy arrays or tensors."""
+        if self.P == 1:
+            return a
+        shape = tuple(a.shape)
+        R, rest = shape[lead], shape[lead + 2 :]
+        a = a.reshape(*shape[:lead], R, self.m, self.P, *rest).swapaxes(lead + 1, lead + 2)
+        return a.reshape(*shape[:lead], R * self.P, self.m, *rest)
+
+    def _to_runs(self, a: Any) -> Any:
+        """The inverse of :meth:`_to_nets` (no leading dims): (R·P, slots / P, *rest) → (R, slots,
+        *rest)."""
+        if self.P == 1:
+            return a
+        shape = tuple(a.shape)
+        R, rest = shape[0] // self.P, shape[2:]
+        a = a.reshape(R, self.P, self.m, *rest).swapaxes(1, 2)
+        return a.reshape(R, self.slots, *rest)
+
+    def _nets_of(self, runs: list[int]) -> list[int]:
+        return [s * self.P + j for s in runs for j in range(self.P)]
+
+    def _per_net(self, values: Any) -> Any:
+        """A per-run (R,) array as one value per network (R·P,)."""
+        return np.repeat(np.asarray(values), self.P)
+
+    def _per_run(self, values: NDArray[Any], s: int) -> float:
+        """Run ``s``'s figure from a per-network (R·P,) array: the mean over its networks."""
+        return float(np.mean(values[s * self.P : (s + 1) * self.P]))
+
+    def _critic_now(self) -> NDArray[np.int8]:
+        return np.stack([np.array(r.venv.venv.critic_obs) for r in self.runs])
+
+    def _store(self, s: int) -> None:
+        """Run ``s``'s networks into its SB3 model(s)."""
+        for j, model in enumerate(self.runs[s].models):
+            self.stack.store_sb3(s * self.P + j, model.policy)
 
     # -- the learn() loop ------------------------------------------------------------------------
 
@@ -307,7 +371,10 @@ class BatchTrainer:
             r.t0 = time.perf_counter()
             callback.on_training_start(locals(), globals())
         self.obs = np.stack([np.asarray(r.model._last_obs) for r in self.runs])
+        self.envs = MultiRunVecEnv([r.venv for r in self.runs], self.obs)
         self.episode_starts = np.ones((len(self.runs), self.slots), dtype=np.float32)
+        if self.critic_dim:
+            self.critic_obs = self._critic_now()
         # fast_torch's other half (the first is the optimizer): the evaluations' action
         # distributions skip their argument checks, as under SB3's learn()
         with distribution_checks(not all(r.config.fast_torch for r in self.runs)):
@@ -336,42 +403,62 @@ class BatchTrainer:
 
     # -- rollouts --------------------------------------------------------------------------------
 
-    def _collect(self) -> _Collected | None:
+    def _collect(self) -> Rollout | None:
         """One rollout of ``n_steps`` for every run (SB3's ``collect_rollouts``); None when every
         run's callback stopped it."""
         for s, r in enumerate(self.runs):
             if _may_evaluate(r, self.n_steps * self.slots):
-                self.stack.store_sb3(s, r.model.policy)  # the callback reads the current policy
+                self._store(s)  # the callback reads the current policy
             r.callback.on_rollout_start()
-        T, n, dev = self.n_steps, self.slots, self.device
+        T, n, dev, C, D = self.n_steps, self.slots, self.device, self.critic_dim, self.obs_dim
         S = len(self.runs)
-        buf = _Collected.empty(T, S, n, self.obs_dim, dev)
+        buf = _Collected.empty(T, S, n, S * self.P, self.m, D, dev, C)
         uniforms = np.stack([r.rng.random((T, n), dtype=np.float32) for r in self.runs], axis=1)
-        buf.uniforms = torch.as_tensor(uniforms, device=dev)
+        buf.uniforms = torch.as_tensor(self._to_nets(uniforms, lead=1), device=dev)
+        policy = self._rollout_policy()
+        host = buf.host() if policy is not None else None
         for t in range(T):
             S = len(self.runs)
-            x = buf.obs[t]
-            x[..., : self.obs_dim].copy_(torch.from_numpy(self.obs.reshape(S, n, self.obs_dim)))
-            with torch.no_grad():
-                logits, values = self.stack.forward(x)
-                actions, log_probs = _sample(logits, buf.uniforms[t])
-            buf.actions[t], buf.values[t], buf.log_probs[t] = actions, values, log_probs
-            host_actions = actions.cpu().numpy()
-            new_obs = np.empty_like(self.obs)
-            rewards = np.empty((S, n), dtype=np.float32)
-            dones = np.empty((S, n), dtype=bool)
+            obs = self._to_nets(self.obs.reshape(S, n, D))
+            if host is not None and policy is not None:  # numpy, on the buffers' memory
+                x = host["obs"][t]
+                x[..., :D] = obs
+                actions, log_probs, values = policy.act(x, host["uniforms"][t])
+                host["actions"][t], host["values"][t], host["log_probs"][t] = (
+                    actions,
+                    values,
+                    log_probs,
+                )
+            else:
+                x = buf.obs[t]
+                x[..., :D].copy_(torch.from_numpy(np.ascontiguousarray(obs)))
+                xc = None
+                if C:
+                    xc = buf.critic_obs[t]
+                    xc[..., :C].copy_(
+                        torch.from_numpy(np.ascontiguousarray(self._to_nets(self.critic_obs)))
+                    )
+                with torch.no_grad():
+                    logits, values_t = self.stack.forward(x, xc)
+                    actions_t, log_probs_t = _sample(logits, buf.uniforms[t])
+                buf.actions[t], buf.values[t], buf.log_probs[t] = actions_t, values_t, log_probs_t
+                actions = actions_t.cpu().numpy()
+            new_obs, rewards, dones, ended = self.envs.step(self._to_runs(actions))
+            new_critic = self._critic_now() if C else self.critic_obs
             stopped, bootstrap = [], []
+            last_key = "terminal_critic_observation" if C else "terminal_observation"
             for s, r in enumerate(self.runs):
-                o, rew, d, infos = r.venv.step(host_actions[s])
-                new_obs[s], rewards[s], dones[s] = o, rew, d
                 r.model.num_timesteps += n
                 if not r.callback.on_step():
                     stopped.append(s)  # learn() returns at once: nothing of this step is kept
                     continue
-                r.model._update_info_buffer(infos, d)
-                for i in np.flatnonzero(d):
-                    info = infos[i]
-                    last = info.get("terminal_observation")
+                slots, infos = ended[s]
+                if not slots:
+                    continue
+                # SB3 reads the infos of the slots that ended alone (episode, is_success)
+                r.model._update_info_buffer(infos, np.ones(len(slots), dtype=bool))
+                for i, info in zip(slots, infos, strict=True):
+                    last = info.get(last_key)
                     if last is not None and info.get("TimeLimit.truncated", False):
                         bootstrap.append((s, i, last))
             if bootstrap:
@@ -380,20 +467,34 @@ class BatchTrainer:
             for s in stopped:
                 self._finish(s)
             self.obs, self.episode_starts, self.dones = new_obs, dones.astype(np.float32), dones
+            self.critic_obs = new_critic
             if stopped:
                 keep = self._drop(stopped)
                 if not self.runs:
                     return None
-                buf.keep(keep)
+                buf.keep(keep, self._nets_of(keep))
+                policy = self._rollout_policy()
+                host = buf.host() if policy is not None else None
         return self._finish_rollout(buf)
+
+    def _rollout_policy(self) -> RolloutPolicy | None:
+        """The numpy rollout step for the current stack; None: the torch path (on CUDA, with a
+        critic input of its own, for ``deterministic = "portable"`` runs, whose bits must not
+        depend on numpy's CPU-dispatched kernels, or asked for with ``rollout_forward="torch"``)."""
+        portable = determinism.wants_portable(r.config for r in self.runs)
+        if self.rollout_forward != "numpy" or self.device.type != "cpu" or self.critic_dim:
+            return None
+        return None if portable else RolloutPolicy(self.stack, self.m)
 
     def _bootstrap(self, rewards: NDArray[np.float32], items: list[tuple[int, int, Any]]) -> None:
         """SB3's timeout bootstrap: ``reward += γ · V(terminal observation)`` where the step
         limit, not the episode, ended a slot."""
-        runs = torch.as_tensor([s for s, _, _ in items], device=self.device)
+        nets = [s * self.P + i % self.P for s, i, _ in items]
+        runs = torch.as_tensor(nets, device=self.device)
         obs = np.stack([np.asarray(last).reshape(-1) for _, _, last in items])
-        x = torch.ones(len(items), self.obs_dim + 1, device=self.device)
-        x[:, : self.obs_dim] = torch.from_numpy(obs)
+        dim = self.critic_dim or self.obs_dim  # the critic's input: its own or the observation
+        x = torch.ones(len(items), dim + 1, device=self.device)
+        x[:, :dim] = torch.from_numpy(obs.astype(np.float32))
         with torch.no_grad():
             values = self.stack.values_of(runs, x).cpu().numpy()
         for (s, i, _), v in zip(items, values, strict=True):
@@ -401,25 +502,33 @@ class BatchTrainer:
 
     def _finish_rollout(self, buf: _Collected) -> Rollout:
         """Values after the last step, GAE, and the rollout in SB3's sample order."""
-        S, n, D = len(self.runs), self.slots, self.obs_dim
-        x = torch.ones(S, n, D + 1, device=self.device)
-        x[..., :D] = torch.from_numpy(self.obs.reshape(S, n, D))
+        S, n, D, C, P = len(self.runs), self.slots, self.obs_dim, self.critic_dim, self.P
+        x = torch.ones(S * P, self.m, D + 1, device=self.device)
+        x[..., :D] = torch.from_numpy(
+            np.ascontiguousarray(self._to_nets(self.obs.reshape(S, n, D)))
+        )
+        xc = None
+        if C:
+            xc = torch.ones(S * P, self.m, C + 1, device=self.device)
+            xc[..., :C] = torch.from_numpy(np.ascontiguousarray(self._to_nets(self.critic_obs)))
         with torch.no_grad():
-            _, last_values = self.stack.forward(x)
-        gammas = np.array([[r.model.gamma] for r in self.runs])
-        lambdas = np.array([[r.model.gae_lambda] for r in self.runs])
+            _, last_values = self.stack.forward(x, xc)
+        gammas = np.array([[r.model.gamma] for r in self.runs for _ in range(P)])
+        lambdas = np.array([[r.model.gae_lambda] for r in self.runs for _ in range(P)])
         values = buf.values.cpu().numpy()
+        # per network, from its own slots' rewards and ends (each agent's own, apart)
         advantages, returns = gae(
-            buf.rewards,
+            np.ascontiguousarray(self._to_nets(buf.rewards, lead=1)),
             values,
-            buf.episode_starts,
+            np.ascontiguousarray(self._to_nets(buf.episode_starts, lead=1)),
             last_values.cpu().numpy(),
-            self.dones.astype(np.float32),
+            np.ascontiguousarray(self._to_nets(self.dones.astype(np.float32))),
             gammas,
             lambdas,
         )
         self._explained = [
-            _explained_variance(values[:, s], returns[:, s]) for s in range(len(self.runs))
+            _explained_variance(values[:, s * P : (s + 1) * P], returns[:, s * P : (s + 1) * P])
+            for s in range(len(self.runs))
         ]
         dev = self.device
         return Rollout(
@@ -429,6 +538,9 @@ class BatchTrainer:
             values=flatten_steps(buf.values).contiguous(),
             advantages=flatten_steps(torch.as_tensor(advantages, device=dev)).contiguous(),
             returns=flatten_steps(torch.as_tensor(returns, device=dev)).contiguous(),
+            critic_obs=None
+            if buf.critic_obs is None
+            else flatten_steps(buf.critic_obs).contiguous(),
         )
 
     # -- updates ---------------------------------------------------------------------------------
@@ -439,16 +551,16 @@ class BatchTrainer:
         progress = [m._current_progress_remaining for m in models]
         lr = np.array([m.lr_schedule(p) for m, p in zip(models, progress, strict=True)])
         common = {
-            "ent_coef": np.array([float(m.ent_coef) for m in models]),
-            "vf_coef": np.array([float(m.vf_coef) for m in models]),
-            "max_grad_norm": np.array([float(m.max_grad_norm) for m in models]),
+            "ent_coef": self._per_net([float(m.ent_coef) for m in models]),
+            "vf_coef": self._per_net([float(m.vf_coef) for m in models]),
+            "max_grad_norm": self._per_net([float(m.max_grad_norm) for m in models]),
         }
         first = models[0]
         if self.algo == "ppo":
             clip = np.array([m.clip_range(p) for m, p in zip(models, progress, strict=True)])
             settings = PPOSettings(
-                lr=lr,
-                clip_range=clip,
+                lr=self._per_net(lr),
+                clip_range=self._per_net(clip),
                 n_epochs=int(first.n_epochs),
                 batch_size=int(first.batch_size),
                 normalize_advantage=bool(first.normalize_advantage),
@@ -456,12 +568,17 @@ class BatchTrainer:
             )
             N = data.actions.shape[1]
             perms = np.stack(
-                [np.stack([r.rng.permutation(N) for r in self.runs]) for _ in range(first.n_epochs)]
+                [
+                    np.stack([r.rng.permutation(N) for r in self.runs for _ in range(self.P)])
+                    for _ in range(first.n_epochs)
+                ]
             )
             stats = ppo_update(self.stack, self.optimizer, data, settings, perms)
             updates = int(first.n_epochs)
         else:
-            a2c = A2CSettings(lr=lr, normalize_advantage=bool(first.normalize_advantage), **common)
+            a2c = A2CSettings(
+                lr=self._per_net(lr), normalize_advantage=bool(first.normalize_advantage), **common
+            )
             stats = a2c_update(self.stack, self.optimizer, data, a2c)
             updates = 1
         for s, (r, m) in enumerate(zip(self.runs, models, strict=True)):
@@ -470,7 +587,7 @@ class BatchTrainer:
             logger = m.logger
             logger.record("train/learning_rate", float(lr[s]))  # as _update_learning_rate does
             for key, values in stats.values.items():
-                logger.record(key, float(values[s]))
+                logger.record(key, self._per_run(values, s))
             logger.record("train/explained_variance", self._explained[s])
             logger.record("train/n_updates", m._n_updates, exclude="tensorboard")
 
@@ -479,16 +596,20 @@ class BatchTrainer:
     def _finish(self, s: int) -> None:
         """End run ``s`` as ``learn()`` ends: final evaluation (if due), then the run directory."""
         r = self.runs[s]
-        self.stack.store_sb3(s, r.model.policy)
+        self._store(s)
         r.callback.on_training_end()
         wall = time.perf_counter() - r.t0
-        policy = r.model.policy
         lr = r.extra.get("lr", float(r.model.lr_schedule(1.0)))
-        policy.optimizer.load_state_dict(self.optimizer.sb3_state(s, policy, lr))
+        for j, model in enumerate(r.models):
+            policy = model.policy
+            policy.optimizer.load_state_dict(self.optimizer.sb3_state(s * self.P + j, policy, lr))
+        for extra in r.agents:
+            extra.num_timesteps, extra._n_updates = r.model.num_timesteps, r.model._n_updates
         r.model._last_obs = self.obs[s].copy()
         _close(r)
         if r.run_dir is not None:
             assert r.evaluator is not None  # make_run gives every run with a directory one
+            save_agent_models(r.run_dir, r.agents)
             r.summary = save_run(r.run_dir, r.config, r.model, r.evaluator, r.targets, wall)
         r.venv.close()
         if r.run_dir is not None:
@@ -498,11 +619,16 @@ class BatchTrainer:
         """Remove the runs ``ended`` from the batch; returns the indices kept."""
         keep = [s for s in range(len(self.runs)) if s not in set(ended)]
         if ended and keep:
-            self.stack = self.stack.select(keep)
-            self.optimizer = self.optimizer.select(self.stack, keep)
+            nets = self._nets_of(keep)
+            self.stack = self.stack.select(nets)
+            self.optimizer = self.optimizer.select(self.stack, nets)
             self.obs, self.episode_starts = self.obs[keep], self.episode_starts[keep]
             self.dones = self.dones[keep]
+            if self.critic_dim:
+                self.critic_obs = self.critic_obs[keep]
         self.runs = [self.runs[s] for s in keep]
+        if ended and keep:
+            self.envs.keep(keep)
         return keep
 
 
@@ -516,7 +642,8 @@ def _may_evaluate(run: BatchRun, rollout: int) -> bool:
 
 @dataclass
 class _Collected:
-    """A rollout being collected: (n_steps, S, slots, ...) arrays, device and host."""
+    """A rollout being collected: device arrays per network (n_steps, networks, their slots,
+    ...), host arrays per run (n_steps, runs, slots)."""
 
     obs: torch.Tensor  # float, with the column of ones
     actions: torch.Tensor
@@ -525,23 +652,35 @@ class _Collected:
     rewards: NDArray[np.float32]
     episode_starts: NDArray[np.float32]
     uniforms: torch.Tensor
+    critic_obs: torch.Tensor | None = None  # float, with the column of ones
 
     @classmethod
-    def empty(cls, T: int, S: int, n: int, D: int, device: torch.device) -> _Collected:
+    def empty(
+        cls, T: int, R: int, n: int, S: int, m: int, D: int, device: torch.device, C: int | None
+    ) -> _Collected:
+        """R runs of n slots each, S networks of m slots each, observations of D values and
+        critic inputs of C (None: the critic reads the observation)."""
         return cls(
-            obs=torch.ones(T, S, n, D + 1, device=device),
-            actions=torch.zeros(T, S, n, dtype=torch.long, device=device),
-            values=torch.zeros(T, S, n, device=device),
-            log_probs=torch.zeros(T, S, n, device=device),
-            rewards=np.zeros((T, S, n), dtype=np.float32),
-            episode_starts=np.zeros((T, S, n), dtype=np.float32),
-            uniforms=torch.zeros(T, S, n, device=device),
+            obs=torch.ones(T, S, m, D + 1, device=device),
+            actions=torch.zeros(T, S, m, dtype=torch.long, device=device),
+            values=torch.zeros(T, S, m, device=device),
+            log_probs=torch.zeros(T, S, m, device=device),
+            rewards=np.zeros((T, R, n), dtype=np.float32),
+            episode_starts=np.zeros((T, R, n), dtype=np.float32),
+            uniforms=torch.zeros(T, S, m, device=device),
+            critic_obs=None if C is None else torch.ones(T, S, m, C + 1, device=device),
         )
 
-    def keep(self, runs: list[int]) -> None:
-        index = torch.as_tensor(runs, device=self.obs.device)
-        for name in ("obs", "actions", "values", "log_probs", "uniforms"):
-            setattr(self, name, getattr(self, name).index_select(1, index))
+    def host(self) -> dict[str, NDArray[Any]]:
+        """numpy views of the CPU tensors (the rollout's numpy path writes through them)."""
+        names = ("obs", "actions", "values", "log_probs", "uniforms")
+        return {name: getattr(self, name).numpy() for name in names}
+
+    def keep(self, runs: list[int], nets: list[int]) -> None:
+        index = torch.as_tensor(nets, device=self.obs.device)
+        for name in ("obs", "actions", "values", "log_probs", "uniforms", "critic_obs"):
+            if getattr(self, name) is not None:
+                setattr(self, name, getattr(self, name).index_select(1, index))
         self.rewards, self.episode_starts = self.rewards[:, runs], self.episode_starts[:, runs]
 
 
@@ -601,7 +740,8 @@ def train_batch(
         if key != keys[0]:
             raise ValueError(
                 f"{config.run_name} cannot share a batch with {configs[0].run_name}: "
-                f"(algo, obs size, slots, shared hyperparams, threads) {key} != {keys[0]}"
+                "(algo, obs size, slots, shared hyperparams, threads, deterministic) "
+                f"{key} != {keys[0]}"
             )
     runs_dirs = [RunDir(p) for p in run_dirs]
     held: list[RunLock] = []
@@ -632,8 +772,8 @@ def _train_locked(
         else:
             todo.append(i)
     if todo:
-        torch.set_num_threads(configs[todo[0]].threads)
-        dev = resolve_device(device, len(todo))
+        determinism.apply(configs[todo[0]])
+        dev = resolve_device(determinism.device(configs[todo[0]], device), len(todo))
         info = {
             "name": "batched",
             "device": str(dev),

@@ -10,9 +10,10 @@ torch's generator seeded with ``seed`` (its state restored afterwards, so evalua
 a training run's own draws): an evaluation is reproducible and every evaluation point of a run
 sees the same draws.
 
-Episodes are played on :class:`~crop_marl.env.core.GridCore` copies, the state and observation logic
-the Parallel env wraps, without its per-step dicts and infos: the same episodes as through
-``GridParallelEnv``'s API (its generator seeded the same way and drawn from in the same order;
+Episodes are played on :class:`~crop_marl.gridworld.core.GridCore` copies, the state and
+observation logic the Parallel env wraps, without its per-step dicts and infos: the same episodes as
+through ``GridParallelEnv``'s API (its generator seeded the same way and drawn from in the same
+order;
 tests/test_evaluate.py checks them against a plain loop over that API), about twice as fast.
 """
 
@@ -27,11 +28,13 @@ import torch
 from gymnasium.utils import seeding
 from numpy.typing import NDArray
 
-from ..env.core import GridCore
-from ..env.engine import BLOCKED_BY_AGENT, FELL_IN_HOLE, REACHED_GOAL, GridWorld
+from ..gridworld.core import GridCore
+from ..gridworld.engine import BLOCKED_BY_AGENT, FELL_IN_HOLE, REACHED_GOAL, GridWorld
 
 Policy = Callable[[NDArray[Any], bool], NDArray[np.int64]]
-"""(batch of observations, deterministic) → (batch,) actions."""
+"""(batch of observations, deterministic) → (batch,) actions. A policy with an ``n_agents``
+attribute (:func:`sb3_policy` of :class:`~crop_marl.rl.algorithms.AgentModels`) acts per agent
+and is called with a third argument, the (batch,) agent index of each observation."""
 Recorder = Callable[[int, GridWorld], None]
 """Called with (episode index, world) after each reset and each step, e.g. to make a video."""
 
@@ -46,6 +49,10 @@ def sb3_policy(model: Any) -> Policy:
     large share of a 100-episode batch (bench key ``eval_seconds_per_evaluation.Mazes7``). Making
     it puts the policy in evaluation mode.
     """
+    from .algorithms import AgentModels
+
+    if isinstance(model, AgentModels):
+        return _agent_policy([sb3_policy(m) for m in model.models])
     policy = model.policy
     policy.set_training_mode(False)  # as predict() does; nothing trains while this is in use
     device = policy.device
@@ -57,6 +64,40 @@ def sb3_policy(model: Any) -> Policy:
         return actions.cpu().numpy().reshape(-1)
 
     return act
+
+
+def _agent_policy(acts: list[Policy]) -> Policy:
+    """A per-agent policy: agent j's observations go through ``acts[j]``."""
+
+    def act(obs: NDArray[Any], deterministic: bool, agents: NDArray[np.int64]) -> NDArray[np.int64]:
+        out = np.zeros(len(obs), dtype=np.int64)
+        for j, agent_act in enumerate(acts):
+            rows = np.flatnonzero(agents == j)
+            if len(rows):
+                out[rows] = agent_act(obs[rows], deterministic)
+        return out
+
+    act.n_agents = len(acts)  # type: ignore[attr-defined]
+    return act
+
+
+def policy_agents(policy: Policy) -> int | None:
+    """The agent count a per-agent policy was trained for (None: one policy for any count)."""
+    return getattr(policy, "n_agents", None)
+
+
+def check_agent_count(policy: Policy, n_agents: int, where: str) -> None:
+    """A per-agent policy acts only with its own agent count.
+
+    Raises:
+        ValueError: naming both counts.
+    """
+    trained = policy_agents(policy)
+    if trained is not None and trained != n_agents:
+        raise ValueError(
+            f"{where} has {n_agents} agent(s), but the policy has one network per agent for "
+            f"{trained} (trained with shared_parameters false); evaluate it with {trained} agents"
+        )
 
 
 @dataclass
@@ -205,6 +246,8 @@ def _play(
 ) -> EvalResult:
     cores = _cores(env_options, min(episodes, MAX_PARALLEL))
     n_agents = cores[0].n_agents
+    check_agent_count(policy, n_agents, f"env {env_options.get('env')!r}")
+    per_agent = policy_agents(policy) is not None
     returns = np.zeros((episodes, n_agents))
     success = np.zeros((episodes, n_agents), dtype=bool)
     holes = np.zeros((episodes, n_agents), dtype=bool)
@@ -218,7 +261,11 @@ def _play(
             record(ep.index, ep.core.world)
     while running:
         batch = np.stack([o for ep in running for o in ep.obs])
-        actions = policy(batch, deterministic).tolist()
+        if per_agent:
+            agents = np.array([i for ep in running for i in ep.acting], dtype=np.int64)
+            actions = policy(batch, deterministic, agents).tolist()  # type: ignore[call-arg]
+        else:
+            actions = policy(batch, deterministic).tolist()
         k = 0
         going_on, started = [], []  # the next batch: episodes going on, then those just begun
         for ep in running:

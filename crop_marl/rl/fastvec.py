@@ -1,4 +1,4 @@
-"""A native SB3 vector env over :class:`~crop_marl.env.parallel_env.GridParallelEnv` copies.
+"""A native SB3 vector env over :class:`~crop_marl.gridworld.parallel_env.GridParallelEnv` copies.
 
 ``make_vec_env(..., backend="native")`` builds it; it does in one class what the supersuit stack
 of :mod:`crop_marl.rl.vec` does in four (``KeepEndedAgents`` → ``pettingzoo_env_to_vec_env_v1`` →
@@ -14,6 +14,13 @@ of :mod:`crop_marl.rl.vec` does in four (``KeepEndedAgents`` → ``pettingzoo_en
 - ``seed(s)`` applies at the next reset, copy ``k`` getting ``s + k``; without a seed the first
   reset draws one from OS entropy, so copies never share a random state.
 
+- with ``critic="state"`` or ``"full"`` (the batched trainer's critics, see
+  :data:`~crop_marl.rl.choices.CRITICS`) it also keeps :attr:`NativeVecEnv.critic_obs`, what each
+  slot's critic reads after the last reset or step: ``state()`` of the slot's copy flattened, then
+  the agent's one-hot index (``"state"``); or the agent's full observation flattened (``"full"``,
+  zeros once the agent has ended, as its observation). Where ``terminal_observation`` is set, the
+  info also holds ``terminal_critic_observation``, the critic's input at the episode's end.
+
 Same seed and actions give the same observations, rewards, dones and infos as the supersuit stack
 (tests/test_fastvec.py); it is only faster, because it steps each copy once through its Parallel
 API and writes straight into the batch, with none of supersuit's per-step space dispatch, dict
@@ -28,7 +35,8 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
-from ..env.parallel_env import GridParallelEnv
+from ..gridworld.parallel_env import GridParallelEnv
+from .choices import CRITICS
 from .seeding import ResetSeeds
 
 
@@ -37,13 +45,18 @@ class NativeVecEnv(VecEnv):
     ``n_envs · n_agents`` slots (see the module docstring for the semantics).
 
     Args:
-        env_options: keyword arguments of :class:`~crop_marl.env.parallel_env.GridParallelEnv`.
+        env_options: keyword arguments of
+            :class:`~crop_marl.gridworld.parallel_env.GridParallelEnv`.
         n_envs: env copies.
+        critic: ``"observation"`` (no critic input kept) or ``"state"`` / ``"full"``: keep
+            :attr:`critic_obs` ((slots, critic_dim) int8, overwritten by each reset and step).
     """
 
-    def __init__(self, env_options: dict[str, Any], n_envs: int):
+    def __init__(self, env_options: dict[str, Any], n_envs: int, critic: str = "observation"):
         if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
             raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
+        if critic not in CRITICS:
+            raise ValueError(f"critic must be one of {CRITICS}, got {critic!r}")
         self.envs = [GridParallelEnv(**env_options) for _ in range(n_envs)]
         first = self.envs[0]
         self.agents = first.possible_agents
@@ -57,6 +70,43 @@ class NativeVecEnv(VecEnv):
         self._actions: list[int] = []
         self._seeds = ResetSeeds(n_envs)
         self.reset_infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        self.critic = critic
+        core = first.core
+        if critic == "state":
+            self._state_size = int(np.prod(core.state_space.shape))
+            self.critic_dim = self._state_size + self.n_agents
+        elif critic == "full":
+            self.critic_dim = int(np.prod(core.full_space.shape))
+        else:
+            self.critic_dim = 0
+        self.critic_obs = np.zeros((self.num_envs, self.critic_dim), dtype=np.int8)
+        if critic == "state":  # the one-hot agent index: constant per slot
+            for k in range(n_envs):
+                for j in range(self.n_agents):
+                    self.critic_obs[k * self.n_agents + j, self._state_size + j] = 1
+
+    # -- the critic's inputs ------------------------------------------------------------------
+
+    def _observe_critic(self, k: int) -> None:
+        """Write copy ``k``'s critic inputs into its rows of :attr:`critic_obs`."""
+        env, n = self.envs[k], self.n_agents
+        rows = self.critic_obs[k * n : (k + 1) * n]
+        if self.critic == "state":
+            rows[:, : self._state_size] = env.core.state().reshape(1, -1)
+        else:
+            world = env.core.world
+            for j in range(n):
+                if world.alive[j]:
+                    rows[j] = world.full_observation(j).reshape(-1)
+                else:
+                    rows[j] = 0
+
+    def _critic_terminal(self, k: int, infos: list[dict[str, Any]]) -> None:
+        """Copy ``k``'s critic inputs at its episode's end, into its slots' infos."""
+        self._observe_critic(k)
+        n = self.n_agents
+        for j in range(n):
+            infos[k * n + j]["terminal_critic_observation"] = self.critic_obs[k * n + j].copy()
 
     # -- seeding and reset --------------------------------------------------------------------
 
@@ -74,6 +124,8 @@ class NativeVecEnv(VecEnv):
             for j, agent in enumerate(agents):
                 obs[k * n + j] = first[agent]
                 infos.append(reset_infos.get(agent, {}))
+            if self.critic_dim:
+                self._observe_critic(k)
         self.reset_infos = infos
         return obs
 
@@ -84,6 +136,7 @@ class NativeVecEnv(VecEnv):
 
     def step_wait(self):
         actions, n, agents = self._actions, self.n_agents, self.agents
+        critic = self.critic_dim > 0
         obs = np.empty(self._shape, dtype=self._dtype)
         rewards = np.zeros(self.num_envs, dtype=np.float32)
         dones = np.zeros(self.num_envs, dtype=bool)
@@ -99,6 +152,9 @@ class NativeVecEnv(VecEnv):
                 if terminated or truncated:
                     dones[base] = True
                     info["terminal_observation"] = o[agent]
+                    if critic:
+                        self._observe_critic(k)
+                        info["terminal_critic_observation"] = self.critic_obs[base].copy()
                     first, reset_infos = env.reset()
                     info.update(reset_infos.get(agent, {}))  # supersuit merges them in too
                     obs[base] = first[agent]
@@ -106,6 +162,8 @@ class NativeVecEnv(VecEnv):
                     obs[base] = o[agent]
                 info["TimeLimit.truncated"] = truncated and not terminated
                 infos[base] = info
+                if critic:
+                    self._observe_critic(k)
                 continue
             o, r, te, tr, inf = env.step(
                 {a: actions[base + env.agent_index[a]] for a in env.agents}
@@ -130,6 +188,8 @@ class NativeVecEnv(VecEnv):
                 else:
                     obs[slot] = last
                 infos[slot] = info
+            if episode_over and critic:
+                self._critic_terminal(k, infos)
             if episode_over:
                 first, reset_infos = env.reset()
                 for j, agent in enumerate(agents):
@@ -137,6 +197,8 @@ class NativeVecEnv(VecEnv):
                     infos[base + j].update(reset_infos.get(agent, {}))
             for j in range(n):
                 infos[base + j]["TimeLimit.truncated"] = cut[j]
+            if critic:
+                self._observe_critic(k)
         return obs, rewards, dones, infos
 
     # -- the rest of SB3's VecEnv interface ----------------------------------------------------

@@ -8,10 +8,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..env.grid import ACTIONS, FIELD
-from ..env.parallel_env import GridParallelEnv
-from ..env.render import layout_rgb
-from .evaluate import Policy
+from ..gridworld.grid import ACTIONS, FIELD
+from ..gridworld.parallel_env import GridParallelEnv
+from ..gridworld.render import layout_rgb
+from .evaluate import Policy, policy_agents
 
 NO_ACTION = -1
 
@@ -21,7 +21,8 @@ def action_map(
 ) -> NDArray[np.int64]:
     """(rows, cols) the greedy action of one agent started on each free cell; −1 elsewhere.
 
-    The env is built with ``env_options`` but one agent, so every cell is seen alone.
+    The env is built with ``env_options`` but one agent, so every cell is seen alone (a policy
+    with one network per agent: agent 0's).
     """
     env = GridParallelEnv(**{**env_options, "n_agents": 1, "random_start": False})
     layout = env.core.layouts[layout_index]
@@ -32,7 +33,11 @@ def action_map(
             seed=0, options={"starts": [cell.tolist()], "layout_index": layout_index}
         )
         observations.append(obs["agent_0"])
-    actions = policy(np.stack(observations), True)
+    batch = np.stack(observations)
+    if policy_agents(policy) is not None:
+        actions = policy(batch, True, np.zeros(len(batch), dtype=np.int64))  # type: ignore[call-arg]
+    else:
+        actions = policy(batch, True)
     out = np.full(layout.shape, NO_ACTION, dtype=np.int64)
     out[cells[:, 0], cells[:, 1]] = actions
     return out

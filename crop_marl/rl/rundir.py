@@ -6,6 +6,8 @@ A run directory (what :func:`crop_marl.rl.train.train` writes, one per run) hold
     metrics.csv    one row per evaluation: steps, wall time, every return
     tb/            TensorBoard events (SB3's logger plus the evaluation returns)
     model.zip      the final model as SB3 saves it (``PPO.load`` reads it)
+    model_agent<j>.zip   with separate parameters (``shared_parameters = false``), agent j's
+                   model for j >= 1, as model.zip (which is agent 0's)
     summary.json   final figures (returns, steps to threshold, time spent evaluating)
     done           written last: a directory without it is unfinished and is redone
     error.txt      a failed run's traceback; its last line says what failed in one line
@@ -42,7 +44,6 @@ import math
 import os
 import re
 import time
-import unicodedata
 import warnings
 import zipfile
 from collections.abc import Iterator
@@ -52,13 +53,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-if TYPE_CHECKING:
-    from .train import RunConfig
+from ..gridworld.grid import ACTION_NAMES
+from .checks import check_path, finite, is_int
 
-MAX_NAME = 100
-"""Longest name (characters) of a folder crop-marl makes from a spec or a file name."""
-MAX_NAME_BYTES = 200
-"""... and its UTF-8 bytes: file systems allow 255 a name, and lock files add 6."""
+if TYPE_CHECKING:
+    from .config import RunConfig
+
 MAX_JSON_BYTES = 16 << 20
 """Largest config.json / summary.json read (they are a few KB)."""
 POLICY_ENTRY = "policy.pth"
@@ -75,6 +75,59 @@ TRUST_PICKLE_HELP = (
 _FULL_DISK = frozenset({errno.ENOSPC, errno.EROFS, getattr(errno, "EDQUOT", errno.ENOSPC)})
 
 
+MAX_AGENT_MODELS = 64
+"""Most per-agent models config.json may name (separate parameters)."""
+MAX_SPACE_VALUES = 1 << 20
+"""Largest observation space config.json may describe (a 101x101 Full observation: 10,201)."""
+
+
+def space_to_json(space: Any) -> dict[str, Any]:
+    """An observation Box as config.json records it: shape, dtype, and low/high as one number
+    where every value is the same, else as nested lists of that shape."""
+
+    def bound(values: NDArray[Any]) -> Any:
+        flat = np.unique(values)
+        return flat[0].item() if len(flat) == 1 else values.tolist()
+
+    return {
+        "shape": list(space.shape),
+        "dtype": str(space.dtype),
+        "low": bound(space.low),
+        "high": bound(space.high),
+    }
+
+
+def space_from_json(data: Any, where: str) -> Any:
+    """The Box :func:`space_to_json` wrote.
+
+    Raises:
+        RunDirError: not such a record (naming ``where`` and what is wrong).
+    """
+    from gymnasium.spaces import Box
+
+    ok = (
+        isinstance(data, dict)
+        and isinstance(data.get("shape"), list)
+        and all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in data["shape"])
+        and data.get("dtype") in ("int8", "int16", "int32", "float32")
+    )
+    if not ok or int(np.prod(data["shape"])) > MAX_SPACE_VALUES:
+        raise RunDirError(f"{where}: 'spaces' holds no observation space crop-marl wrote")
+    shape = tuple(data["shape"])
+    try:
+        low, high = (
+            np.broadcast_to(np.asarray(data[k], dtype=float), shape) for k in ("low", "high")
+        )
+    except (KeyError, ValueError, TypeError) as err:
+        raise RunDirError(
+            f"{where}: the observation space's bounds are unreadable ({err})"
+        ) from None
+    if not (np.isfinite(low).all() and np.isfinite(high).all() and (low <= high).all()):
+        raise RunDirError(f"{where}: the observation space's bounds are not finite low <= high")
+    dtype = np.dtype(data["dtype"])
+    return Box(low.astype(dtype), high.astype(dtype), shape=shape, dtype=dtype)
+
+
 class RunDirError(ValueError):
     """A run directory that cannot be read or used, with the path and what is wrong."""
 
@@ -89,47 +142,6 @@ class NotARunFolder(RunDirError):
 
 
 # -- names, paths and errors --------------------------------------------------------------------
-
-
-def check_name(value: Any, what: str) -> str:
-    """``value`` if it can be one folder name inside ``--out``; else ValueError naming ``what``.
-
-    A name is non-empty, at most :data:`MAX_NAME` characters (:data:`MAX_NAME_BYTES` in UTF-8),
-    not ``.`` or ``..``, does not start with ``.`` (hidden: reports skip such folders, and lock
-    files are hidden names beside runs), and holds no path separator and no control character.
-
-    Examples:
-        >>> check_name("Maze11__radius-ppo__s0", "run name")
-        'Maze11__radius-ppo__s0'
-    """
-    if not isinstance(value, str) or not value:
-        raise ValueError(f"{what} must be a non-empty string, got {value!r}")
-    why = None
-    if value in (".", ".."):
-        why = "'.' and '..' are not folder names"
-    elif value.startswith("."):
-        why = "it starts with '.' (a hidden folder, which reports skip)"
-    elif "/" in value or "\\" in value or (os.altsep and os.altsep in value):
-        why = "it holds a path separator"
-    elif any(unicodedata.category(ch) == "Cc" for ch in value):
-        bad = next(ch for ch in value if unicodedata.category(ch) == "Cc")
-        why = f"it holds the control character {bad!r}"
-    elif len(value) > MAX_NAME:
-        why = f"it is {len(value)} characters long; at most {MAX_NAME}"
-    elif len(value.encode("utf-8", "surrogatepass")) > MAX_NAME_BYTES:
-        why = f"it is {len(value.encode('utf-8', 'surrogatepass'))} bytes; at most {MAX_NAME_BYTES}"
-    if why:
-        raise ValueError(f"{what} {value!r} cannot be a folder name: {why}")
-    return value
-
-
-def check_path(value: str | os.PathLike[str], what: str) -> Path:
-    """``value`` as a Path; ValueError naming ``what`` when it holds a NUL byte (no OS takes
-    one, and Python's own error names no path)."""
-    text = os.fspath(value)
-    if "\0" in text:
-        raise ValueError(f"{what} {text!r} holds a NUL byte, which no path may hold")
-    return Path(text)
 
 
 _HINTS = {
@@ -293,7 +305,8 @@ def read_metrics(path: Path, strict: bool = True) -> dict[str, NDArray[np.float6
             half-written line).
 
     Raises:
-        ValueError: a malformed file (strict), naming the file and line.
+        ValueError: a malformed file (strict), naming the file and line: a row of another length,
+            a value that is no number, or one that is not finite (``inf``, ``nan``).
     """
     columns: dict[str, list[float]] = {}
     try:
@@ -309,6 +322,11 @@ def read_metrics(path: Path, strict: bool = True) -> dict[str, NDArray[np.float6
                     if len(row) != len(header):
                         raise ValueError(f"{len(row)} fields, the header has {len(header)}")
                     values = [float(v) for v in row]
+                    bad = next((i for i, v in enumerate(values) if not math.isfinite(v)), None)
+                    if bad is not None:  # every value train writes is finite; a plot is not
+                        raise ValueError(
+                            f"column {header[bad]!r} is {row[bad]!r}, not a finite number"
+                        )
                 except ValueError as err:
                     if strict:
                         raise ValueError(f"{path}, line {line_no}: {err}") from None
@@ -322,7 +340,10 @@ def read_metrics(path: Path, strict: bool = True) -> dict[str, NDArray[np.float6
 
 # -- the run directory --------------------------------------------------------------------------
 
-_TEMP = re.compile(r"\.(config\.json|summary\.json|done|error\.txt)\.tmp\d+|\.model\.tmp\.zip")
+_TEMP = re.compile(
+    r"\.(config\.json|summary\.json|done|error\.txt)\.tmp\d+|\.model(_agent[1-9]\d*)?\.tmp\.zip"
+)
+_AGENT_MODEL = re.compile(r"model_agent[1-9]\d*\.zip")
 _EVENTS = re.compile(r"events\.out\.tfevents\..+")
 
 
@@ -345,6 +366,8 @@ class RunDir:
     ERROR = "error.txt"
     FILES = (CONFIG, METRICS, MODEL, SUMMARY, DONE, ERROR)
     """The regular files a run directory may hold (besides tb/ and temporary files)."""
+    READ_BY_REPORTS = (CONFIG, METRICS, SUMMARY, MODEL)
+    """What a report reads of a run (the model only for heatmaps)."""
 
     def __init__(self, path: str | os.PathLike[str]):
         self.path = check_path(path, "run directory")
@@ -376,6 +399,11 @@ class RunDir:
     def temp_model_file(self) -> Path:
         """Where the model is saved before it is renamed to model.zip."""
         return self.path / ".model.tmp.zip"
+
+    def agent_model_file(self, agent: int) -> Path:
+        """Agent ``agent``'s model with separate parameters: model.zip for agent 0, else
+        ``model_agent<j>.zip``."""
+        return self.model_file if agent == 0 else self.path / f"model_agent{agent}.zip"
 
     @property
     def summary_file(self) -> Path:
@@ -417,7 +445,9 @@ class RunDir:
                     for p in inside
                     if p.is_symlink() or not p.is_file() or not _EVENTS.fullmatch(p.name)
                 ]
-            elif not entry.is_file() or not (name in self.FILES or _TEMP.fullmatch(name)):
+            elif not entry.is_file() or not (
+                name in self.FILES or _TEMP.fullmatch(name) or _AGENT_MODEL.fullmatch(name)
+            ):
                 foreign.append(name + ("/" if entry.is_dir() else ""))
         return foreign
 
@@ -542,13 +572,13 @@ class RunDir:
         return data
 
     def load_config(self) -> RunConfig:
-        """The run's :class:`~crop_marl.rl.train.RunConfig`, its fields checked.
+        """The run's :class:`~crop_marl.rl.config.RunConfig`, its fields checked.
 
         Raises:
             FileNotFoundError: no config.json.
             RunDirError: unreadable, or a field a run could not have had (naming it).
         """
-        from .train import RunConfig
+        from .config import RunConfig
 
         data = self.read_config()
         try:
@@ -578,7 +608,8 @@ class RunDir:
         """The config and final model of a finished run, without unpickling anything.
 
         The model is the SB3 algorithm (PPO or A2C) rebuilt from config.json — the observation
-        and action spaces from the run's env, the networks and schedules from its
+        and action spaces as it records them (older runs: from the run's training env, which must
+        then still exist), the networks and schedules from its
         hyperparameters — into which model.zip's saved state is read without running code:
 
         - ``policy.pth`` (the policy's weights) and ``policy.optimizer.pth`` (the optimizer's
@@ -587,7 +618,9 @@ class RunDir:
           has, with the same type (``num_timesteps``, ``ent_coef`` as a schedule left it, ...);
           its pickled entries (``:serialized:``, what SB3 unpickles) are never decoded.
 
-        It acts like the saved model (tested); it has no env.
+        It acts like the saved model (tested); it has no env. A run with separate parameters
+        gives an :class:`~crop_marl.rl.algorithms.AgentModels` of one such model per agent
+        (model.zip, then model_agent1.zip, ...), which acts only with that agent count.
 
         Args:
             trust_pickle: load model.zip with SB3's own loader instead, which unpickles its
@@ -602,79 +635,130 @@ class RunDir:
         config = self.load_config()
         if not self.model_file.is_file():
             raise RunDirError(f"{self.path}: no {self.MODEL} (the run is marked done without it)")
-        from .train import algo_class, build_model
+        from gymnasium.spaces import Discrete
 
-        if trust_pickle:
-            try:
-                model = algo_class(config.algo).load(self.model_file, device="cpu")
-            except Exception as err:  # whatever SB3's unpickling of a foreign file raises
+        from .algorithms import AgentModels, algo_class, build_model
+
+        spaces = self.read_config().get("spaces")
+        if spaces is not None and (
+            not isinstance(spaces, dict)
+            or spaces.get("actions") != len(ACTION_NAMES)
+            or not is_int(spaces.get("agents", 1))
+            or not 1 <= spaces.get("agents", 1) <= MAX_AGENT_MODELS
+        ):
+            raise RunDirError(f"{self.config_file}: 'spaces' is not what train wrote")
+        n_models = 1
+        if not config.shared_parameters:
+            if spaces is not None and "agents" in spaces:
+                n_models = spaces["agents"]
+            else:  # a run written before config.json recorded its agent count
+                from ..gridworld.core import GridCore
+
+                n_models = GridCore(**config.env_options()).n_agents
+        files = [self.agent_model_file(j) for j in range(n_models)]
+        for path in files[1:]:
+            if not path.is_file():
                 raise RunDirError(
-                    f"{self.model_file}: SB3 cannot load it ({_brief(err)})"
-                ) from None
-            return config, model
-        try:
-            model = build_model(config)
-        except ValueError as err:
-            raise RunDirError(f"{self.config_file}: {err}") from None
+                    f"{self.path}: no {path.name} (a run with separate parameters for "
+                    f"{n_models} agents saves one model per agent)"
+                )
+        models = []
+        for path in files:
+            if trust_pickle:
+                try:
+                    model = algo_class(config.algo).load(path, device="cpu")
+                except Exception as err:  # whatever SB3's unpickling of a foreign file raises
+                    raise RunDirError(f"{path}: SB3 cannot load it ({_brief(err)})") from None
+            else:
+                try:
+                    if spaces is None:  # a run written before config.json recorded its spaces
+                        model = build_model(config)
+                    else:
+                        observation = space_from_json(
+                            spaces.get("observation"), str(self.config_file)
+                        )
+                        model = build_model(config, observation, Discrete(len(ACTION_NAMES)))
+                except RunDirError:
+                    raise
+                except ValueError as err:
+                    raise RunDirError(f"{self.config_file}: {err}") from None
+                self._read_model(path, model)
+            models.append(model)
+        if config.shared_parameters:
+            return config, models[0]
+        return config, AgentModels(models)
+
+    def _read_model(self, path: Path, model: Any) -> None:
+        """Read the SB3 model.zip at ``path`` into ``model`` without unpickling (see
+        :meth:`load_model`)."""
         policy = model.policy
         size = sum(t.numel() * t.element_size() for t in policy.state_dict().values())
         limit = 4 * size + (1 << 20)  # Adam keeps two tensors a parameter; the rest is framing
         try:
-            with zipfile.ZipFile(self.model_file) as archive:
+            with zipfile.ZipFile(path) as archive:
                 names = set(archive.namelist())
                 if POLICY_ENTRY not in names:
                     raise RunDirError(
-                        f"{self.model_file}: holds no {POLICY_ENTRY} (entries: "
+                        f"{path}: holds no {POLICY_ENTRY} (entries: "
                         f"{', '.join(sorted(names)[:8]) or 'none'}); not a model SB3 saved"
                     )
-                weights = self._tensors(archive, POLICY_ENTRY, limit)
+                weights = self._tensors(archive, POLICY_ENTRY, limit, path)
                 optimizer = (
-                    self._tensors(archive, OPTIMIZER_ENTRY, limit)
+                    self._tensors(archive, OPTIMIZER_ENTRY, limit, path)
                     if OPTIMIZER_ENTRY in names
                     else None
                 )
-                data = self._entry(archive, "data", MAX_JSON_BYTES) if "data" in names else b""
+                data = (
+                    self._entry(archive, "data", MAX_JSON_BYTES, path) if "data" in names else b""
+                )
         except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError) as err:
-            raise RunDirError(f"{self.model_file}: not a zip archive SB3 wrote ({err})") from None
+            raise RunDirError(f"{path}: not a zip archive SB3 wrote ({err})") from None
         try:
             policy.load_state_dict(weights)
             if optimizer is not None:
                 policy.optimizer.load_state_dict(optimizer)
         except (RuntimeError, ValueError, KeyError) as err:
             raise RunDirError(
-                f"{self.model_file}: its saved state does not fit the policy config.json "
+                f"{path}: its saved state does not fit the policy config.json "
                 f"describes ({_brief(err)})"
             ) from None
         _restore_scalars(model, data)
         policy.set_training_mode(False)
-        return config, model
 
-    def _entry(self, archive: zipfile.ZipFile, name: str, limit: int) -> bytes:
-        """One entry of model.zip, at most ``limit`` bytes read (whatever its header claims)."""
+    def _entry(
+        self, archive: zipfile.ZipFile, name: str, limit: int, path: Path | None = None
+    ) -> bytes:
+        """One entry of model.zip (or ``path``), at most ``limit`` bytes read (whatever its
+        header claims)."""
+        path = path or self.model_file
         with archive.open(name) as f:
             data = f.read(limit + 1)
         if len(data) > limit:
             raise RunDirError(
-                f"{self.model_file}: its {name} is over {limit:,} bytes, far more than the policy "
+                f"{path}: its {name} is over {limit:,} bytes, far more than the policy "
                 "config.json describes"
             )
         return data
 
-    def _tensors(self, archive: zipfile.ZipFile, name: str, limit: int) -> dict[str, Any]:
-        """A ``torch.save``d state dict from model.zip, read with ``weights_only=True``."""
+    def _tensors(
+        self, archive: zipfile.ZipFile, name: str, limit: int, path: Path | None = None
+    ) -> dict[str, Any]:
+        """A ``torch.save``d state dict from model.zip (or ``path``), read with
+        ``weights_only=True``."""
         import torch
 
-        data = self._entry(archive, name, limit)
+        path = path or self.model_file
+        data = self._entry(archive, name, limit, path)
         try:
             with warnings.catch_warnings():  # torch's notes on odd pickles: we refuse them anyway
                 warnings.simplefilter("ignore", UserWarning)
                 state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
         except Exception as err:  # any parse failure of untrusted bytes: named, never run
             raise RunDirError(
-                f"{self.model_file}: its {name} is not a plain tensor state dict ({_brief(err)})"
+                f"{path}: its {name} is not a plain tensor state dict ({_brief(err)})"
             ) from None
         if not isinstance(state, dict) or not all(isinstance(k, (str, int)) for k in state):
-            raise RunDirError(f"{self.model_file}: its {name} is not a state dict")
+            raise RunDirError(f"{path}: its {name} is not a state dict")
         return state
 
 
@@ -711,19 +795,12 @@ def is_finished(run_dir: str | os.PathLike[str]) -> bool:
     return RunDir(run_dir).is_finished()
 
 
-def finite(value: Any) -> bool:
-    """A real number (not bool) that is neither NaN nor infinite."""
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-
-
 __all__ = [
     "RunDir",
     "RunDirError",
     "RunBusy",
     "NotARunFolder",
     "RunLock",
-    "check_name",
-    "check_path",
     "fs_error_line",
     "fills_the_disk",
     "is_finished",

@@ -17,6 +17,12 @@ so every layer is one ``bmm``):
   (the other columns stay exactly 0: nothing reads them, so their gradient is 0 and neither Adam
   nor RMSprop moves them).
 
+With a ``critic_dim`` C (a critic that reads an input of its own: the env's state, or the full
+observation, see :mod:`crop_marl.rl.batched`), ``w1`` holds the policy nets' first layers alone,
+``(S, D + 1, H)``, and ``w1v`` ``(S, C + 1, H)`` the value nets' (laid out after ``w1``); the
+passes and updates then take the critic's input beside the observation
+(:attr:`Rollout.critic_obs`), and only the actor goes to and from an SB3 policy.
+
 Weights are stored ``(in, out)`` (the transpose of ``torch.nn.Linear.weight``). Gradients are
 computed by hand into ``grad`` (same layout), without autograd: the per-op overhead of autograd
 and ``torch.optim`` is most of an SB3 minibatch step at these sizes. :func:`ppo_update` and
@@ -46,40 +52,65 @@ class StackedActorCritic:
         obs_dim: D, the flattened observation size.
         n_actions: A, the size of the ``Discrete`` action space.
         device: where the parameters live.
+        critic_dim: None (the critic reads the observation, SB3's ``MlpPolicy``), or C, the size
+            of a critic input of its own (a centralised or asymmetric critic): the value nets'
+            first layers are then ``w1v`` (S, C + 1, H) and ``w1`` is the policy nets' alone
+            (S, D + 1, H); the passes take the critic's input beside the observation.
 
     Parameters start at zero: load each run's from an SB3 policy with :meth:`load_sb3`.
     """
 
-    def __init__(self, n_runs: int, obs_dim: int, n_actions: int, device: str | torch.device):
+    def __init__(
+        self,
+        n_runs: int,
+        obs_dim: int,
+        n_actions: int,
+        device: str | torch.device,
+        critic_dim: int | None = None,
+    ):
         self.S, self.D, self.A, self.H = n_runs, obs_dim, n_actions, HIDDEN
+        self.C = critic_dim
         self.device = torch.device(device)
         S, D, A, H = n_runs, obs_dim, n_actions, HIDDEN
-        self.shapes = {"w1": (S, D + 1, 2 * H), "w2": (2 * S, H + 1, H), "w3": (2 * S, H + 1, A)}
+        if critic_dim is None:
+            self.shapes = {"w1": (S, D + 1, 2 * H)}
+        else:
+            self.shapes = {"w1": (S, D + 1, H), "w1v": (S, critic_dim + 1, H)}
+        self.shapes.update({"w2": (2 * S, H + 1, H), "w3": (2 * S, H + 1, A)})
         self.sizes = {k: math.prod(v) for k, v in self.shapes.items()}
         total = sum(self.sizes.values())
         self.theta = torch.zeros(total, device=self.device)
         self.grad = torch.zeros(total, device=self.device)
-        self.w1, self.w2, self.w3 = self._views(self.theta)
-        self.g1, self.g2, self.g3 = self._views(self.grad)
+        views, grads = self._named_views(self.theta), self._named_views(self.grad)
+        self.w1, self.w2, self.w3 = views["w1"], views["w2"], views["w3"]
+        self.g1, self.g2, self.g3 = grads["w1"], grads["w2"], grads["w3"]
+        self.w1v, self.g1v = views.get("w1v"), grads.get("w1v")
         self._buffers: dict[int, dict[str, torch.Tensor]] = {}
 
-    def _views(self, flat: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        out, start = [], 0
+    def _named_views(self, flat: torch.Tensor) -> dict[str, torch.Tensor]:
+        out, start = {}, 0
         for key, shape in self.shapes.items():
-            out.append(flat[start : start + self.sizes[key]].view(shape))
+            out[key] = flat[start : start + self.sizes[key]].view(shape)
             start += self.sizes[key]
-        return tuple(out)
+        return out
+
+    def _views(self, flat: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``flat``'s (w1, w2, w3) views (w1: the policy nets' first layers alone with a critic
+        input of its own)."""
+        views = self._named_views(flat)
+        return views["w1"], views["w2"], views["w3"]
 
     def run_blocks(self, flat: torch.Tensor) -> list[torch.Tensor]:
         """``flat`` (laid out as ``theta``) as blocks whose dim 1 is the run: (k, S, n)."""
-        w1, w2, w3 = self._views(flat)
         S = self.S
-        return [w1.view(1, S, -1), w2.view(2, S, -1), w3.view(2, S, -1)]
+        k = {"w1": 1, "w1v": 1, "w2": 2, "w3": 2}
+        return [v.view(k[name], S, -1) for name, v in self._named_views(flat).items()]
 
     # -- SB3 policies in and out ---------------------------------------------------------------
 
     def _sb3_pairs(self, s: int, policy: Any) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """(our view, SB3 tensor in our orientation) for every parameter of run ``s``."""
+        """(our view, SB3 tensor in our orientation) for every parameter of run ``s`` that the
+        SB3 policy holds (with a critic input of its own: the actor's alone)."""
         H = self.H
         pi, vf = policy.mlp_extractor.policy_net, policy.mlp_extractor.value_net
         if len(pi) != 4 or len(vf) != 4:
@@ -87,17 +118,17 @@ class StackedActorCritic:
         pairs = [
             (self.w1[s, :-1, :H], pi[0].weight.T),
             (self.w1[s, -1, :H], pi[0].bias),
-            (self.w1[s, :-1, H:], vf[0].weight.T),
-            (self.w1[s, -1, H:], vf[0].bias),
             (self.w2[s, :-1], pi[2].weight.T),
             (self.w2[s, -1], pi[2].bias),
-            (self.w2[self.S + s, :-1], vf[2].weight.T),
-            (self.w2[self.S + s, -1], vf[2].bias),
             (self.w3[s, :-1], policy.action_net.weight.T),
             (self.w3[s, -1], policy.action_net.bias),
-            (self.w3[self.S + s, :-1, :1], policy.value_net.weight.T),
-            (self.w3[self.S + s, -1, :1], policy.value_net.bias),
         ]
+        if self.C is None:
+            pairs += [
+                (self.w1[s, :-1, H:], vf[0].weight.T),
+                (self.w1[s, -1, H:], vf[0].bias),
+                *self._sb3_value_tail(s, policy),
+            ]
         for ours, theirs in pairs:
             if ours.shape != theirs.shape:
                 raise ValueError(
@@ -106,46 +137,74 @@ class StackedActorCritic:
                 )
         return pairs
 
-    def load_sb3(self, s: int, policy: Any) -> None:
-        """Copy an SB3 ``ActorCriticPolicy``'s parameters into run ``s``."""
+    def _sb3_value_tail(self, s: int, policy: Any) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The value net's second layer and head: (ours, SB3's) for run ``s``."""
+        vf = policy.mlp_extractor.value_net
+        return [
+            (self.w2[self.S + s, :-1], vf[2].weight.T),
+            (self.w2[self.S + s, -1], vf[2].bias),
+            (self.w3[self.S + s, :-1, :1], policy.value_net.weight.T),
+            (self.w3[self.S + s, -1, :1], policy.value_net.bias),
+        ]
+
+    def load_sb3(self, s: int, policy: Any, seed: int = 0) -> None:
+        """Copy an SB3 ``ActorCriticPolicy``'s parameters into run ``s``.
+
+        With a critic input of its own, the critic takes SB3's value net's second layer and head,
+        and a first layer drawn as SB3 draws one (orthogonal, gain √2, zero bias) from ``seed``.
+        """
         with torch.no_grad():
             for ours, theirs in self._sb3_pairs(s, policy):
                 ours.copy_(theirs)
+            if self.C is not None:
+                for ours, theirs in self._sb3_value_tail(s, policy):
+                    ours.copy_(theirs)
+                assert self.w1v is not None
+                weight = orthogonal(self.C, self.H, math.sqrt(2), np.random.default_rng(seed))
+                self.w1v[s, :-1].copy_(torch.as_tensor(weight))
+                self.w1v[s, -1].zero_()
 
     def store_sb3(self, s: int, policy: Any) -> None:
-        """Copy run ``s``'s parameters into an SB3 ``ActorCriticPolicy``."""
+        """Copy run ``s``'s parameters into an SB3 ``ActorCriticPolicy`` (with a critic input of
+        its own, the actor's alone: SB3's value net reads the observation, so it keeps what it
+        holds)."""
         with torch.no_grad():
             for ours, theirs in self._sb3_pairs(s, policy):
                 theirs.copy_(ours)
 
     def sb3_order(self, s: int, policy: Any, flat: torch.Tensor) -> list[torch.Tensor]:
         """Run ``s``'s slice of ``flat`` (e.g. an optimizer state laid out as ``theta``) as tensors
-        in the order and orientation of ``policy.parameters()``."""
-        views = dict(zip(("w1", "w2", "w3"), self._views(flat), strict=True))
+        in the order and orientation of ``policy.parameters()`` (zeros for SB3's value net when
+        the critic has an input of its own: nothing trained it)."""
+        w1, w2, w3 = self._views(flat)
         H, S = self.H, self.S
-        w1, w2, w3 = views["w1"], views["w2"], views["w3"]
-        by_param = {
-            id(p): t
-            for p, t in (
-                (policy.mlp_extractor.policy_net[0].weight, w1[s, :-1, :H].T),
-                (policy.mlp_extractor.policy_net[0].bias, w1[s, -1, :H]),
-                (policy.mlp_extractor.policy_net[2].weight, w2[s, :-1].T),
-                (policy.mlp_extractor.policy_net[2].bias, w2[s, -1]),
-                (policy.mlp_extractor.value_net[0].weight, w1[s, :-1, H:].T),
-                (policy.mlp_extractor.value_net[0].bias, w1[s, -1, H:]),
-                (policy.mlp_extractor.value_net[2].weight, w2[S + s, :-1].T),
-                (policy.mlp_extractor.value_net[2].bias, w2[S + s, -1]),
-                (policy.action_net.weight, w3[s, :-1].T),
-                (policy.action_net.bias, w3[s, -1]),
+        pi, vf = policy.mlp_extractor.policy_net, policy.mlp_extractor.value_net
+        pairs = [
+            (pi[0].weight, w1[s, :-1, :H].T),
+            (pi[0].bias, w1[s, -1, :H]),
+            (pi[2].weight, w2[s, :-1].T),
+            (pi[2].bias, w2[s, -1]),
+            (policy.action_net.weight, w3[s, :-1].T),
+            (policy.action_net.bias, w3[s, -1]),
+        ]
+        if self.C is None:
+            pairs += [
+                (vf[0].weight, w1[s, :-1, H:].T),
+                (vf[0].bias, w1[s, -1, H:]),
+                (vf[2].weight, w2[S + s, :-1].T),
+                (vf[2].bias, w2[S + s, -1]),
                 (policy.value_net.weight, w3[S + s, :-1, :1].T),
                 (policy.value_net.bias, w3[S + s, -1, :1]),
-            )
-        }
-        return [by_param[id(p)].contiguous() for p in policy.parameters()]
+            ]
+        by_param = {id(p): t for p, t in pairs}
+        return [
+            by_param[id(p)].contiguous() if id(p) in by_param else torch.zeros_like(p)
+            for p in policy.parameters()
+        ]
 
     def select(self, keep: list[int]) -> StackedActorCritic:
         """A new stack of the runs ``keep`` (in that order), parameters copied."""
-        out = StackedActorCritic(len(keep), self.D, self.A, self.device)
+        out = StackedActorCritic(len(keep), self.D, self.A, self.device, self.C)
         index = torch.as_tensor(keep, device=self.device)
         for dst, src in zip(out.run_blocks(out.theta), self.run_blocks(self.theta), strict=True):
             dst.copy_(src.index_select(1, index))
@@ -158,22 +217,36 @@ class StackedActorCritic:
         bufs = self._buffers.get(n)
         if bufs is None:
             S, H, A, dev = self.S, self.H, self.A, self.device
-            h1 = torch.ones(2, S, n, H + 1, device=dev)  # last column: the constant 1 (bias)
-            h2 = torch.ones(2 * S, n, H + 1, device=dev)
-            bufs = {
-                "h1": h1,
-                "h2": h2,
-                "dout": torch.zeros(2 * S, n, A, device=dev),
-                "dpre1": torch.empty(S, n, 2, H, device=dev),
-            }
+            # ordinary tensors also when first asked for inside an update's inference mode, so
+            # that a forward pass outside one may write into them
+            with torch.inference_mode(False):
+                h1 = torch.ones(2, S, n, H + 1, device=dev)  # last column: the constant 1 (bias)
+                h2 = torch.ones(2 * S, n, H + 1, device=dev)
+                bufs = {
+                    "h1": h1,
+                    "h2": h2,
+                    "dout": torch.zeros(2 * S, n, A, device=dev),
+                    "dpre1": torch.empty(S, n, 2, H, device=dev),
+                }
             self._buffers[n] = bufs
         return bufs
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _critic_input(self, x: torch.Tensor, critic_x: torch.Tensor | None) -> torch.Tensor:
+        if self.C is None:
+            return x
+        if critic_x is None:
+            raise ValueError(f"this stack's critic reads an input of its own (size {self.C})")
+        return critic_x
+
+    def forward(
+        self, x: torch.Tensor, critic_x: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Logits and values of every run for its own batch.
 
         Args:
             x: (S, n, D + 1) float observations with a last column of ones.
+            critic_x: (S, n, C + 1) the critic's inputs with a last column of ones (only, and
+                needed, with a ``critic_dim``).
 
         Returns:
             logits (S, n, A) and values (S, n), views of work buffers that the next forward pass
@@ -183,21 +256,35 @@ class StackedActorCritic:
         n = x.shape[1]
         bufs = self._scratch(n)
         h1, h2 = bufs["h1"], bufs["h2"]
-        pre1 = torch.bmm(x, self.w1)  # (S, n, 2H): both nets' first layers at once
-        # tanh writes each net's half into its own slab of h1: (S, n, 2, H) → (2, S, n, H)
-        torch.tanh(pre1.view(S, n, 2, H).permute(2, 0, 1, 3), out=h1[..., :H])
-        torch.tanh(torch.bmm(h1.view(2 * S, n, H + 1), self.w2), out=h2[..., :H])
-        out = torch.bmm(h2, self.w3)
+        if self.C is None:
+            pre1 = torch.bmm(x, self.w1)  # (S, n, 2H): both nets' first layers at once
+            # tanh writes each net's half into its own slab of h1: (S, n, 2, H) → (2, S, n, H)
+            _tanh(pre1.view(S, n, 2, H).permute(2, 0, 1, 3), out=h1[..., :H])
+        else:
+            assert self.w1v is not None
+            _tanh(torch.bmm(x, self.w1), out=h1[0, ..., :H])
+            _tanh(torch.bmm(self._critic_input(x, critic_x), self.w1v), out=h1[1, ..., :H])
+        _tanh(torch.bmm(h1.view(2 * S, n, H + 1), self.w2), out=h2[..., :H])
+        # the heads' product transposed, (2S, A, n): with A columns MKL is several times slower
+        # than with A rows (bench: 95 → 34 µs at 8 runs × 64)
+        out = torch.bmm(self.w3.transpose(1, 2), h2.transpose(1, 2)).transpose(1, 2)
         return out[:S], out[S:, :, 0]
 
-    def backward(self, x: torch.Tensor, dlogits: torch.Tensor, dvalues: torch.Tensor) -> None:
+    def backward(
+        self,
+        x: torch.Tensor,
+        dlogits: torch.Tensor,
+        dvalues: torch.Tensor,
+        critic_x: torch.Tensor | None = None,
+    ) -> None:
         """Gradients into ``grad`` of a loss given its gradients w.r.t. the last :meth:`forward`'s
-        outputs (which must have been for this ``x``).
+        outputs (which must have been for this ``x`` and ``critic_x``).
 
         Args:
             x: (S, n, D + 1) the forward pass's input.
             dlogits: (S, n, A).
             dvalues: (S, n).
+            critic_x: (S, n, C + 1) the forward pass's critic input (with a ``critic_dim``).
         """
         S, H = self.S, self.H
         n = x.shape[1]
@@ -205,28 +292,39 @@ class StackedActorCritic:
         h1, h2, dout, dpre1 = bufs["h1"], bufs["h2"], bufs["dout"], bufs["dpre1"]
         dout[:S].copy_(dlogits)
         dout[S:, :, 0].copy_(dvalues)
-        torch.bmm(h2.transpose(1, 2), dout, out=self.g3)
+        self.g3.copy_(torch.bmm(dout.transpose(1, 2), h2).transpose(1, 2))  # as in forward
         dh = torch.bmm(dout, self.w3[:, :H].transpose(1, 2))
         t2 = h2[..., :H]
         dh = torch.addcmul(dh, dh * t2, t2, value=-1)  # tanh' = 1 - tanh²
         torch.bmm(h1.view(2 * S, n, H + 1).transpose(1, 2), dh, out=self.g2)
         dh = torch.bmm(dh, self.w2[:, :H].transpose(1, 2)).view(2, S, n, H)
         t1 = h1[..., :H]
-        torch.addcmul(dh, dh * t1, t1, value=-1, out=dpre1.permute(2, 0, 1, 3))
-        torch.bmm(x.transpose(1, 2), dpre1.view(S, n, 2 * H), out=self.g1)
+        if self.C is None:
+            torch.addcmul(dh, dh * t1, t1, value=-1, out=dpre1.permute(2, 0, 1, 3))
+            torch.bmm(x.transpose(1, 2), dpre1.view(S, n, 2 * H), out=self.g1)
+            return
+        assert self.g1v is not None
+        dpre = torch.addcmul(dh, dh * t1, t1, value=-1)  # (2, S, n, H)
+        torch.bmm(x.transpose(1, 2), dpre[0], out=self.g1)
+        torch.bmm(self._critic_input(x, critic_x).transpose(1, 2), dpre[1], out=self.g1v)
 
     def values_of(self, runs: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """Values of single observations, each under its own run's value net.
+        """Values of single inputs, each under its own run's value net.
 
         Args:
             runs: (k,) int64 run indices.
-            x: (k, D + 1) float observations with a last column of ones.
+            x: (k, D + 1) float observations with a last column of ones ((k, C + 1) critic
+                inputs with a ``critic_dim``).
 
         Returns:
             (k,) values.
         """
         H = self.H
-        w1 = self.w1.index_select(0, runs)[:, :, H:]
+        if self.C is None:
+            w1 = self.w1.index_select(0, runs)[:, :, H:]
+        else:
+            assert self.w1v is not None
+            w1 = self.w1v.index_select(0, runs)
         w2 = self.w2.index_select(0, runs + self.S)
         w3 = self.w3.index_select(0, runs + self.S)[:, :, :1]
         h = torch.bmm(x[:, None, :], w1).tanh_()
@@ -245,6 +343,24 @@ class StackedActorCritic:
         for block in self.run_blocks(self.grad):
             block.mul_(coef.view(1, -1, 1))
         return norms
+
+
+def orthogonal(rows: int, cols: int, gain: float, rng: np.random.Generator) -> NDArray[np.float32]:
+    """A (rows, cols) matrix with orthonormal columns or rows, times ``gain``: what
+    ``torch.nn.init.orthogonal_`` draws for a layer's (cols, rows) weight, here from ``rng``."""
+    a = rng.standard_normal((max(rows, cols), min(rows, cols)))
+    q, r = np.linalg.qr(a)
+    q *= np.sign(np.diag(r))
+    q = q if rows >= cols else q.T
+    return (gain * q).astype(np.float32)
+
+
+def _tanh(x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """tanh(x) into ``out`` as 2·σ(2x) − 1, ``x`` a temporary (scaled in place): torch's CPU
+    tanh costs about twice its sigmoid at these sizes; the two agree to a few float32 ulps of 1
+    (|Δ| ≤ 2.4e-7)."""
+    torch.sigmoid(x.mul_(2), out=out)
+    return out.mul_(2).sub_(1)
 
 
 def with_ones(x: torch.Tensor) -> torch.Tensor:
@@ -409,6 +525,8 @@ class Rollout:
         values: (S, N) its values.
         advantages: (S, N) GAE advantages.
         returns: (S, N) ``advantages + values``.
+        critic_obs: (S, N, C + 1) the critic's inputs with a column of ones, for a stack with a
+            ``critic_dim`` (None: the critic reads ``obs``).
     """
 
     obs: torch.Tensor
@@ -417,6 +535,7 @@ class Rollout:
     values: torch.Tensor
     advantages: torch.Tensor
     returns: torch.Tensor
+    critic_obs: torch.Tensor | None = None
 
 
 def gae(
@@ -525,6 +644,9 @@ class UpdateStats:
     values: dict[str, NDArray[np.float64]]
 
 
+# The updates run in inference mode: gradients are computed by hand, and without autograd's
+# dispatch each of the many small torch calls of a minibatch step costs less (bench: -15%).
+@torch.inference_mode()
 def ppo_update(
     model: StackedActorCritic,
     optimizer: StackedAdam,
@@ -565,6 +687,9 @@ def ppo_update(
         perm = torch.as_tensor(permutations[epoch], device=device)
         rows = (perm + offsets).view(-1)
         obs = data.obs.view(S * N, -1).index_select(0, rows).view(S, N, -1)
+        critic_obs = None
+        if data.critic_obs is not None:
+            critic_obs = data.critic_obs.view(S * N, -1).index_select(0, rows).view(S, N, -1)
         actions = torch.gather(data.actions, 1, perm)[..., None]
         onehot = torch.zeros(S, N, A, device=device).scatter_(2, actions, 1.0)
         old_log_prob = torch.gather(data.log_probs, 1, perm)[..., None]
@@ -576,7 +701,8 @@ def ppo_update(
         for k, mb in enumerate(batches):
             n = mb.stop - mb.start
             x = obs[:, mb]
-            logits, values = model.forward(x)
+            xc = None if critic_obs is None else critic_obs[:, mb]
+            logits, values = model.forward(x, xc)
             # log-softmax through logsumexp: the same values, faster over 4 actions
             log_softmax = logits - torch.logsumexp(logits, -1, keepdim=True)
             probs = log_softmax.exp()
@@ -597,7 +723,7 @@ def ppo_update(
             if with_entropy:
                 # d(−mean entropy)/dlogits = p·(log p + H)/n with H = −Σ p log p
                 dlogits += probs * (log_softmax - neg_entropy) * (ent / n)
-            model.backward(x, dlogits, dvalues)
+            model.backward(x, dlogits, dvalues, xc)
             model.clip_grad_norm(max_norm)
             optimizer.step(settings.lr)
             if n == size:
@@ -646,6 +772,7 @@ class A2CSettings:
     normalize_advantage: bool = False
 
 
+@torch.inference_mode()
 def a2c_update(
     model: StackedActorCritic,
     optimizer: StackedRMSprop | StackedAdam,
@@ -662,7 +789,7 @@ def a2c_update(
     adv = data.advantages
     if settings.normalize_advantage:
         adv = (adv - adv.mean(1, keepdim=True)) / (adv.std(1, keepdim=True) + 1e-8)
-    logits, values = model.forward(data.obs)
+    logits, values = model.forward(data.obs, data.critic_obs)
     log_softmax = torch.log_softmax(logits, -1)
     probs = log_softmax.exp()
     log_prob = torch.gather(log_softmax, 2, data.actions[..., None])
@@ -674,7 +801,7 @@ def a2c_update(
     if np.any(settings.ent_coef != 0):
         dlogits += probs * (log_softmax - neg_entropy) * (ent / N)
     policy_loss = -(adv[..., None] * log_prob).mean((1, 2))
-    model.backward(data.obs, dlogits, dvalues)
+    model.backward(data.obs, dlogits, dvalues, data.critic_obs)
     model.clip_grad_norm(
         torch.as_tensor(settings.max_grad_norm, dtype=torch.float32, device=device)
     )
@@ -698,6 +825,7 @@ __all__ = [
     "a2c_update",
     "flatten_steps",
     "gae",
+    "orthogonal",
     "ppo_update",
     "with_ones",
 ]

@@ -9,7 +9,8 @@ Every agent of every copy is one slot of the vector env and all slots share one 
 (parameter sharing). Each class below exists because supersuit 3.11.0 (with SB3 2.9 and
 PettingZoo 1.27) gets something wrong; each has a test that fails without it (tests/test_vec.py):
 
-- :class:`KeepEndedAgents` replaces ``black_death_v3``, which tests ``terminations & truncations``
+- :class:`~crop_marl.gridworld.wrappers.KeepEndedAgents` (the env layer's, so that other
+  libraries can use it too) replaces ``black_death_v3``, which tests ``terminations & truncations``
   where it means OR: it adds an all-zero step to every episode and never marks the real last one.
 - :class:`SeededSB3VecEnv` replaces supersuit's SB3 wrapper, whose ``seed()`` calls a method the
   concatenated env lacks (so ``PPO(seed=0)`` crashes), which lets copies cloned from one env share
@@ -31,43 +32,16 @@ from typing import Any
 
 import numpy as np
 import supersuit
-from pettingzoo import ParallelEnv
-from pettingzoo.utils.wrappers import BaseParallelWrapper
 from stable_baselines3.common.vec_env import VecMonitor
 from supersuit.vector.sb3_vector_wrapper import SB3VecEnvWrapper
 
-from ..env.parallel_env import GridParallelEnv
+from ..gridworld.parallel_env import GridParallelEnv
+from ..gridworld.wrappers import KeepEndedAgents
 from .choices import VEC_BACKENDS as BACKENDS
 from .fastvec import NativeVecEnv
 from .seeding import ResetSeeds
 
-
-class KeepEndedAgents(BaseParallelWrapper):
-    """Keeps every agent in the dicts until the whole episode ends (a correct black death).
-
-    An agent that has ended reports, at every later step, a zero observation, reward 0 and
-    ``terminated=True`` — so its real last step is the one marked done, no value is bootstrapped
-    through the zeros, and the vector env keeps its width. The episode ends when every agent has.
-    """
-
-    def __init__(self, env: ParallelEnv):
-        super().__init__(env)
-        self._zeros = {a: np.zeros_like(env.observation_space(a).low) for a in env.possible_agents}
-
-    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
-        obs, infos = self.env.reset(seed=seed, options=options)
-        self.agents = self.env.possible_agents[:]
-        return obs, infos
-
-    def step(self, actions: dict[str, Any]):
-        live = self.env.agents
-        obs, rew, term, trunc, infos = self.env.step({a: actions[a] for a in live})
-        for agent in self.possible_agents:
-            if agent not in obs:
-                obs[agent] = self._zeros[agent]
-                rew[agent], term[agent], trunc[agent], infos[agent] = 0.0, True, False, {}
-        self.agents = self.possible_agents[:] if self.env.agents else []
-        return obs, rew, term, trunc, infos
+__all__ = ["KeepEndedAgents", "SeededSB3VecEnv", "TeamMonitor", "make_vec_env"]
 
 
 class SeededSB3VecEnv(SB3VecEnvWrapper):
@@ -157,6 +131,7 @@ def make_vec_env(
     n_envs: int = 4,
     seed: int | None = None,
     backend: str = "supersuit",
+    critic: str = "observation",
 ) -> TeamMonitor:
     """The SB3 vector env of ``n_envs`` copies of ``GridParallelEnv(**env_options)``.
 
@@ -169,17 +144,22 @@ def make_vec_env(
         PPO("MlpPolicy", venv).learn(10_000)
 
     Args:
-        env_options: keyword arguments of :class:`~crop_marl.env.parallel_env.GridParallelEnv`.
+        env_options: keyword arguments of
+            :class:`~crop_marl.gridworld.parallel_env.GridParallelEnv`.
         n_envs: env copies; the vector env has ``n_envs · n_agents`` slots.
         seed: copy i is reset with ``seed + i`` at the first reset (SB3's ``seed()`` overrides).
         backend: ``"supersuit"`` (the reference) or ``"native"`` (same results, faster).
+        critic: ``"state"`` or ``"full"``: the native env also keeps each slot's critic input
+            (:class:`~crop_marl.rl.fastvec.NativeVecEnv`'s ``critic_obs``; the batched trainer).
     """
     if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
         raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if critic != "observation" and backend != "native":
+        raise ValueError(f"critic {critic!r} needs backend 'native', got backend {backend!r}")
     if backend == "native":
-        native = NativeVecEnv(env_options, n_envs)
+        native = NativeVecEnv(env_options, n_envs, critic=critic)
         if seed is not None:
             native.seed(seed)
         return TeamMonitor(native, agents_per_env=native.n_agents)

@@ -3,9 +3,9 @@
 An :class:`EpisodeRecorder` is handed to the evaluation (``run_episodes(..., record=...)``) and
 keeps, for the first few episodes, the state after each reset and step: the layout and where each
 agent stands (a few bytes a step, not pictures). :func:`write_video` then draws the frames one by
-one with :func:`crop_marl.env.render.frame` — every agent in its colour, its index drawn when there
-are several — and writes a GIF (Pillow, which the ``train`` extra brings with matplotlib) or an MP4
-(imageio with its ffmpeg binary: the ``video`` extra).
+one with :func:`crop_marl.gridworld.render.frame` — every agent in its colour, its index drawn
+when there are several — and writes a GIF (Pillow, which the ``train`` extra brings with matplotlib)
+or an MP4 (imageio with its ffmpeg binary: the ``video`` extra).
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from ..env.engine import GridWorld
-from ..env.render import TILE, frame
+from ..gridworld.engine import GridWorld
+from ..gridworld.render import TILE, frame
 
 VIDEO_FORMATS = (".gif", ".mp4")
 VIDEO_EXTRA = "pip install 'crop-marl[video]'"

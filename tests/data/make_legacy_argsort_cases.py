@@ -1,6 +1,6 @@
 """Record numpy ≤ 1.24's argsort order, and the paper code's Object observation, as test cases.
 
-Run it once under an old numpy; the tests then check ``crop_marl.env.legacy_argsort`` and
+Run it once under an old numpy; the tests then check ``crop_marl.gridworld.legacy_argsort`` and
 ``Object(ties="authors")`` against what that numpy really did, on any numpy::
 
     python -m venv /tmp/np124 && /tmp/np124/bin/pip install numpy==1.24.4 gymnasium pettingzoo
@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from crop_marl.env.grid import AGENT, FIELD, GOAL, HOLE, WALL
-from crop_marl.env.registry import get_spec
+from crop_marl.gridworld.grid import AGENT, FIELD, GOAL, HOLE, WALL
+from crop_marl.gridworld.registry import get_spec
 
 OUT = Path(__file__).with_name("legacy_argsort_cases.json")
 LAYOUTS = {  # env name → how many of its (distinct, first-drawn) layouts to record

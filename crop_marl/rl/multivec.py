@@ -1,0 +1,390 @@
+"""The env copies of every run of a batch stepped as one batch (the batched trainer's rollouts).
+
+:class:`MultiRunVecEnv` takes over S runs' vector envs (each a
+:class:`~crop_marl.rl.fastvec.NativeVecEnv` of ``n`` copies under
+:class:`~crop_marl.rl.vec.TeamMonitor`, as :func:`~crop_marl.rl.vec.make_vec_env` builds them with
+``backend="native"``) once SB3 has reset them, and steps all S · n copies with one call: actions
+(S, slots) in; observations (S, slots, *obs_shape), rewards and dones (S, slots) out, and the infos
+of the slots that ended (what SB3's episode-info buffer and the timeout bootstrap read).
+
+Same seeds and actions give the same observations, rewards, dones and infos as stepping each run's
+own vec env (tests/test_multivec.py), with each copy's own generator drawing what it draws there.
+How a step is computed depends on the env:
+
+- **arrays** (one agent, a deterministic observation): the copies' state is arrays over copies —
+  cells on one Wall-padded canvas per copy, positions, step counts — and one step is a few numpy
+  operations for all copies: the move, the cell it lands on, rewards and ends, and the
+  observation by fancy indexing (Radius and Action: a window of offsets around each position;
+  Full: the grid with the agent drawn in; other types, e.g. Object, through a per-run memo of
+  (layout, cell) → observation). A reset draws the layout and starts from the copy's generator
+  through :meth:`~crop_marl.gridworld.core.GridCore.draw_start`, and a fixed start draws nothing;
+- **per copy** (several agents or a stochastic observation such as RAD): each run's vec env is
+  stepped as before.
+
+After the hand-over the runs' vec envs must not be stepped: their copies' generators live on here,
+their worlds do not.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..gridworld.crop import Action, Full, Radius
+from ..gridworld.grid import (
+    AGENT,
+    GOAL,
+    GOAL_REWARD,
+    HOLE,
+    HOLE_REWARD,
+    MAX_CODE,
+    MOVES,
+    STEP_REWARD,
+    WALL,
+)
+from ..gridworld.observation_type import ObservationType
+from .fastvec import NativeVecEnv
+
+_DR = np.array([m[0] for m in MOVES], dtype=np.int64)
+_DC = np.array([m[1] for m in MOVES], dtype=np.int64)
+_REWARD = np.full(MAX_CODE + 1, STEP_REWARD, dtype=np.float32)
+_REWARD[GOAL] += GOAL_REWARD
+_REWARD[HOLE] += HOLE_REWARD
+"""The reward of a step onto a cell, by its code (a Wall: the agent stays, −1)."""
+_ENDS = np.zeros(MAX_CODE + 1, dtype=bool)
+_ENDS[[GOAL, HOLE]] = True
+
+Ended = tuple[list[int], list[dict[str, Any]]]
+"""One run's ended slots of a step: their indices and their infos (TeamMonitor's, ``episode``
+included where the copy's episode ended)."""
+
+
+def array_path(natives: Sequence[NativeVecEnv]) -> bool:
+    """Whether :class:`MultiRunVecEnv` steps these vec envs as arrays (one agent, deterministic
+    observations, no critic input of their own) rather than each on its own."""
+    return all(
+        v.n_agents == 1
+        and not getattr(v, "critic_dim", 0)
+        and not v.envs[0].core.observation.stochastic
+        for v in natives
+    )
+
+
+class MultiRunVecEnv:
+    """S runs' vec envs stepped as one batch (see the module docstring).
+
+    Args:
+        venvs: each run's ``TeamMonitor(NativeVecEnv)``, reset (SB3's ``_setup_learn`` does it),
+            all with the same slots and observation shape.
+        obs: (S, slots, *obs_shape) what those resets observed (SB3's ``_last_obs`` of each run).
+
+    Attributes:
+        obs: (S, slots, *obs_shape) the observations after the last reset or step.
+        arrays: whether the copies are stepped as arrays (else each run's vec env is stepped).
+    """
+
+    def __init__(self, venvs: Sequence[Any], obs: NDArray[Any]):
+        if not venvs:
+            raise ValueError("venvs must hold at least one run's vec env, got none")
+        natives = [v.venv for v in venvs]
+        for v in natives:
+            if not isinstance(v, NativeVecEnv):
+                raise ValueError(f"venvs must wrap NativeVecEnv (backend 'native'), got {v!r}")
+        first = natives[0]
+        for v in natives:
+            if v.num_envs != first.num_envs or v.observation_space.shape != first._shape[1:]:
+                raise ValueError(
+                    "venvs must share slots and observation shape: "
+                    f"{v.num_envs} x {v.observation_space.shape} vs "
+                    f"{first.num_envs} x {first.observation_space.shape}"
+                )
+        self.monitors = list(venvs)
+        self.natives = natives
+        self.S, self.slots = len(natives), first.num_envs
+        self.obs_shape = tuple(first.observation_space.shape)
+        self.dtype = first.observation_space.dtype
+        self.obs = np.asarray(obs)
+        if self.obs.shape != (self.S, self.slots, *self.obs_shape):
+            raise ValueError(
+                f"obs must have shape {(self.S, self.slots, *self.obs_shape)}, got {self.obs.shape}"
+            )
+        self.arrays = array_path(natives)
+        if self.arrays:
+            self._adopt()
+
+    # -- the array path: state ----------------------------------------------------------------
+
+    def _adopt(self) -> None:
+        """Copy the copies' state (after their reset) into arrays."""
+        envs = [env for v in self.natives for env in v.envs]
+        self.envs = envs
+        self.cores = [env.core for env in envs]
+        C = self.C = len(envs)
+        obs_types = {core.observation for core in self.cores}
+        self.obs_type: ObservationType | None = obs_types.pop() if len(obs_types) == 1 else None
+        shapes = {layout.shape for core in self.cores for layout in core.layouts}
+        rows, cols = max(s[0] for s in shapes), max(s[1] for s in shapes)
+        self.mode, cells, m = _obs_plan(self.obs_type, shapes)
+        self.m = m
+        self.PR, self.PC = rows + 2 * m, cols + 2 * m
+        # the observed cells as flat offsets on the canvas: around the agent's cell (a window)
+        # or from the canvas's origin (Full); where a window holds the agent's own cell
+        self._offsets = np.array([dr * self.PC + dc for dr, dc in cells], dtype=np.int64)
+        self._self_cells = np.array(
+            [i for i, cell in enumerate(cells) if cell == (0, 0) and self.mode == "window"],
+            dtype=np.intp,
+        )
+        self._moves = _DR * self.PC + _DC  # each action's move as a flat offset
+        # every copy's static cells on a Wall canvas of one shape; positions as flat indices in
+        # it (row · PC + col), a copy's canvas starting at _base[k] of the flat array
+        self.canvas = np.zeros((C, self.PR, self.PC), dtype=np.int8)
+        self._flat = self.canvas.reshape(-1)
+        self._base = np.arange(C, dtype=np.int64) * (self.PR * self.PC)
+        self.pos = np.zeros(C, dtype=np.int64)
+        self.t = np.zeros(C, dtype=np.int64)
+        self.max_steps = np.array([core.world.max_steps for core in self.cores], dtype=np.int64)
+        terminate = [core.world.step_limit == "terminate" for core in self.cores]
+        self.terminate_at_limit = np.array(terminate, dtype=bool)
+        self._any_terminate = any(terminate)
+        self.fixed = np.array([core.fixed_start for core in self.cores], dtype=bool)
+        self._layouts: list[Any] = [None] * C
+        self._memos: list[dict[Any, NDArray[Any]]] = [{} for _ in range(self.S)]
+        for k, core in enumerate(self.cores):
+            self._place(k, core.layout, core.world.positions[0])
+            self.t[k] = core.world.t
+        # a fixed start's cell, where a reset puts the copy back without drawing
+        self._start = self.pos.copy()
+        for k, core in enumerate(self.cores):
+            if self.fixed[k]:
+                self._start[k] = self._flat_cell(core.layout.starts[0])
+        self.returns = np.concatenate([mon.episode_returns for mon in self.monitors])
+        self.lengths = np.concatenate([mon.episode_lengths for mon in self.monitors])
+        self._t_start = [mon.t_start for mon in self.monitors]
+
+    def _flat_cell(self, cell: Any) -> int:
+        """A layout's (row, col) as a flat index of the padded canvas."""
+        return (int(cell[0]) + self.m) * self.PC + int(cell[1]) + self.m
+
+    def _place(self, k: int, layout: Any, start: Any) -> None:
+        """Copy ``k`` on ``layout`` at cell ``start`` (layout coordinates), at step 0."""
+        if layout is not self._layouts[k]:
+            rows, cols = layout.shape
+            m = self.m
+            self.canvas[k] = 0
+            self.canvas[k, m : m + rows, m : m + cols] = layout.grid
+            self._layouts[k] = layout
+        self.pos[k] = self._flat_cell(start)
+        self.t[k] = 0
+
+    def _observe(self, copies: NDArray[np.intp] | None = None) -> NDArray[Any]:
+        """(len(copies), *obs_shape) the copies' observations of their current state (None:
+        every copy)."""
+        base, pos = self._base, self.pos
+        if copies is not None:
+            base, pos = base[copies], pos[copies]
+        n = len(pos)
+        if self.mode == "window":
+            out = self._flat[(base + pos)[:, None] + self._offsets]
+            out[:, self._self_cells] = AGENT
+            return out.reshape(n, *self.obs_shape)
+        if self.mode == "full":
+            out = self._flat[base[:, None] + self._offsets]
+            out[np.arange(n), pos] = AGENT  # no margin: the flat cell is the grid's
+            return out.reshape(n, *self.obs_shape)
+        out = np.empty((n, *self.obs_shape), dtype=self.dtype)
+        for i, k in enumerate(range(self.C) if copies is None else copies.tolist()):
+            out[i] = self._memo_observe(k)
+        return out
+
+    def _memo_observe(self, k: int) -> NDArray[Any]:
+        """Copy ``k``'s observation through its run's (layout, cell) memo."""
+        core, layout = self.cores[k], self._layouts[k]
+        r, c = divmod(int(self.pos[k]), self.PC)
+        pos = (r - self.m, c - self.m)
+        memo = self._memos[k // self.slots]
+        key = (id(layout.grid), pos)
+        obs = memo.get(key) if core.spec.fresh is None else None
+        if obs is None:
+            canvas = layout.grid.copy()
+            canvas[pos] = AGENT
+            obs = np.array(core.observation.observe(canvas, pos, None))
+            if core.spec.fresh is None:  # a fresh maze is never seen again
+                memo[key] = obs
+        return obs
+
+    # -- stepping -----------------------------------------------------------------------------
+
+    def step(
+        self, actions: NDArray[Any], full_infos: bool = False
+    ) -> tuple[NDArray[Any], NDArray[np.float32], NDArray[np.bool_], list[Any]]:
+        """One step of every copy of every run.
+
+        Args:
+            actions: (S, slots) integer actions.
+            full_infos: return every slot's info (as each run's vec env does), not only the
+                ended slots' (slower; for tests and callers that read them all).
+
+        Returns:
+            (obs, rewards, dones, infos): (S, slots, *obs_shape) observations (a reset's first
+            observation where a copy's episode ended), (S, slots) float32 rewards and bool dones,
+            and per run either its :data:`Ended` slots or (``full_infos``) its list of infos.
+        """
+        actions = np.asarray(actions)
+        if actions.shape != (self.S, self.slots):
+            raise ValueError(
+                f"actions must have shape {(self.S, self.slots)} (runs, slots), got {actions.shape}"
+            )
+        if not self.arrays:
+            return self._step_each(actions, full_infos)
+        # the engine's one-agent step (GridWorld._step_one) for every copy at once
+        target = self.pos + self._moves[actions.reshape(-1)]
+        cell = self._flat[self._base + target]
+        self.pos = np.where(cell != WALL, target, self.pos)
+        self.t += 1
+        rewards = _REWARD[cell]
+        terminated = _ENDS[cell]
+        truncated = (self.t >= self.max_steps) & ~terminated
+        if self._any_terminate:  # step_limit="terminate": the limit ends as a termination
+            limit = truncated & self.terminate_at_limit
+            terminated, truncated = terminated | limit, truncated & ~limit
+        dones = terminated | truncated
+        obs = self._observe()
+        self.returns += rewards
+        self.lengths += 1
+        ended = np.flatnonzero(dones)
+        S, n = self.S, self.slots
+        ended_infos: list[dict[str, Any]] = []
+        if len(ended):
+            ended_infos = self._end(ended, cell[ended], truncated[ended], obs[ended])
+            obs[ended] = self._observe(ended)
+        self.obs = obs.reshape(S, n, *self.obs_shape)
+        out_rewards, out_dones = rewards.reshape(S, n), dones.reshape(S, n)
+        if full_infos:
+            infos: list[Any] = [[_running_info() for _ in range(n)] for _ in range(S)]
+            for k, info in zip(ended.tolist(), ended_infos, strict=True):
+                infos[k // n][k % n] = info
+        else:
+            infos = [([], []) for _ in range(S)]
+            for k, info in zip(ended.tolist(), ended_infos, strict=True):
+                slots, run_infos = infos[k // n]
+                slots.append(k % n)
+                run_infos.append(info)
+        return self.obs, out_rewards, out_dones, infos
+
+    def _end(
+        self,
+        ended: NDArray[np.intp],
+        cells: NDArray[np.int8],
+        truncated: NDArray[np.bool_],
+        last: NDArray[Any],
+    ) -> list[dict[str, Any]]:
+        """The copies ``ended`` ended their episodes on ``cells``: their infos (as NativeVecEnv
+        and TeamMonitor give them), then each copy's reset, drawn from its generator."""
+        fixed = self.fixed[ended]
+        self.pos[ended] = np.where(fixed, self._start[ended], self.pos[ended])
+        self.t[ended] = 0
+        now = time.time()
+        infos = []
+        rows = zip(
+            ended.tolist(),
+            cells.tolist(),
+            truncated.tolist(),
+            fixed.tolist(),
+            self.returns[ended].tolist(),
+            self.lengths[ended].tolist(),
+            strict=True,
+        )
+        for i, (k, cell, cut, is_fixed, ret, length) in enumerate(rows):
+            info: dict[str, Any] = {
+                "is_success": cell == GOAL,
+                "fell_in_hole": cell == HOLE,
+                "TimeLimit.truncated": cut,
+                "terminal_observation": last[i],
+            }
+            core = self.cores[k]
+            if not is_fixed:
+                layout, starts = core.draw_start(self.envs[k]._np_random)
+                self._place(k, layout, starts[0])
+                info.update(core.reset_info())
+            s = k // self.slots
+            info["episode"] = {"r": ret, "l": length, "t": round(now - self._t_start[s], 6)}
+            self.monitors[s].episode_count += 1
+            infos.append(info)
+        self.returns[ended] = 0
+        self.lengths[ended] = 0
+        return infos
+
+    def _step_each(
+        self, actions: NDArray[Any], full_infos: bool
+    ) -> tuple[NDArray[Any], NDArray[np.float32], NDArray[np.bool_], list[Any]]:
+        """The per-copy path: each run's own vec env."""
+        S, n = self.S, self.slots
+        obs = np.empty((S, n, *self.obs_shape), dtype=self.dtype)
+        rewards = np.empty((S, n), dtype=np.float32)
+        dones = np.empty((S, n), dtype=bool)
+        out: list[Any] = []
+        for s, venv in enumerate(self.monitors):
+            o, r, d, infos = venv.step(actions[s])
+            obs[s], rewards[s], dones[s] = o, r, d
+            if full_infos:
+                out.append(infos)
+            else:
+                ended = np.flatnonzero(d).tolist()
+                out.append((ended, [infos[i] for i in ended]))
+        self.obs = obs
+        return obs, rewards, dones, out
+
+    # -- the batch ----------------------------------------------------------------------------
+
+    def keep(self, runs: list[int]) -> None:
+        """Go on with the runs ``runs`` alone (in that order; e.g. after others ended)."""
+        self.monitors = [self.monitors[s] for s in runs]
+        self.natives = [self.natives[s] for s in runs]
+        self.obs = self.obs[runs]
+        old_S, self.S = self.S, len(runs)
+        if not self.arrays:
+            return
+        n = self.slots
+        copies = np.array([s * n + j for s in runs for j in range(n)], dtype=np.intp)
+        self.envs = [self.envs[k] for k in copies]
+        self.cores = [self.cores[k] for k in copies]
+        self._layouts = [self._layouts[k] for k in copies]
+        self._memos = [self._memos[s] for s in runs]
+        self._t_start = [self._t_start[s] for s in runs]
+        self.canvas = np.ascontiguousarray(self.canvas[copies])
+        self._flat = self.canvas.reshape(-1)
+        self.C = len(copies)
+        self._base = np.arange(self.C, dtype=np.int64) * (self.PR * self.PC)
+        for name in ("pos", "t", "max_steps", "terminate_at_limit", "fixed", "_start"):
+            setattr(self, name, getattr(self, name)[copies])
+        self.returns, self.lengths = self.returns[copies], self.lengths[copies]
+        assert old_S >= self.S
+
+
+def _running_info() -> dict[str, Any]:
+    """The info of a one-agent slot whose episode goes on (as the env gives it)."""
+    return {"is_success": False, "fell_in_hole": False, "TimeLimit.truncated": False}
+
+
+def _obs_plan(
+    obs_type: ObservationType | None, shapes: set[tuple[int, int]]
+) -> tuple[str, list[tuple[int, int]], int]:
+    """How the array path observes: ``("window", cells, margin)`` for Radius and Action, the
+    (row, col) deltas of the cells read around the agent and the Wall margin they need;
+    ``("full", cells, 0)`` for Full on one grid shape, every cell from the origin; else
+    ``("memo", [], 0)``."""
+    if isinstance(obs_type, Radius):
+        pr, pc = obs_type.rho
+        cells = [(dr, dc) for dr in range(-pr, pr + 1) for dc in range(-pc, pc + 1)]
+        return "window", cells, max(pr, pc)
+    if isinstance(obs_type, Action):
+        cells = list(obs_type.moves)
+        return "window", cells, max(max(abs(dr), abs(dc)) for dr, dc in cells)
+    if isinstance(obs_type, Full) and len(shapes) == 1:
+        ((rows, cols),) = shapes
+        return "full", [(r, c) for r in range(rows) for c in range(cols)], 0
+    return "memo", [], 0

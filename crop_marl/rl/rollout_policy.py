@@ -1,0 +1,77 @@
+"""The rollout's forward pass and action draws in numpy, on the stacked networks' own memory.
+
+In a rollout every step evaluates S tiny actor-critics on a few observations each: (S, n, D + 1)
+inputs through :class:`~crop_marl.rl.stacked.StackedActorCritic`'s three stacked layers, then
+one categorical draw per slot. At these sizes the cost is per call, not arithmetic, and a numpy
+call costs a fraction of a torch call (no dispatcher, no autograd bookkeeping), so on the CPU
+:class:`RolloutPolicy` computes the step in numpy, reading the parameters through numpy views of
+the stack's ``theta`` (the optimizer updates them in place, so the views stay current) and writing
+into preallocated buffers.
+
+The arithmetic is torch's up to rounding: numpy's BLAS sums the products in its own order, so
+logits and values differ from :meth:`~crop_marl.rl.stacked.StackedActorCritic.forward`'s by a few
+float32 ulps (tests/test_rollout_policy.py bounds it), and a draw whose uniform lies within that
+distance of a cumulative probability can take the neighbouring action (about once in 10⁷ draws).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .stacked import StackedActorCritic
+
+
+class RolloutPolicy:
+    """A CPU stack's rollout step in numpy.
+
+    Args:
+        stack: the S actor-critics (on the CPU; their parameters are read, never copied).
+        n: observations per run and step (the slots).
+    """
+
+    def __init__(self, stack: StackedActorCritic, n: int):
+        if stack.device.type != "cpu":
+            raise ValueError(f"RolloutPolicy needs a CPU stack, got device {stack.device}")
+        if getattr(stack, "C", None) is not None:
+            raise ValueError("RolloutPolicy reads the stacked layout without a critic input")
+        S, H, A = stack.S, stack.H, stack.A
+        self.S, self.H, self.A, self.n = S, H, A, n
+        self.w1, self.w2, self.w3 = (w.detach().numpy() for w in (stack.w1, stack.w2, stack.w3))
+        self._pre1 = np.empty((S, n, 2 * H), dtype=np.float32)
+        self._h1 = np.ones((2 * S, n, H + 1), dtype=np.float32)  # last column: the bias input
+        self._pre2 = np.empty((2 * S, n, H), dtype=np.float32)
+        self._h2 = np.ones((2 * S, n, H + 1), dtype=np.float32)
+        self._out = np.empty((2 * S, n, A), dtype=np.float32)
+
+    def act(
+        self, x: NDArray[np.float32], uniforms: NDArray[np.float32]
+    ) -> tuple[NDArray[np.int64], NDArray[np.float32], NDArray[np.float32]]:
+        """Actions, their log-probabilities and the values of one step.
+
+        Args:
+            x: (S, n, D + 1) float32 observations with a last column of ones.
+            uniforms: (S, n) float32 in [0, 1), one per draw (inverse CDF, as the torch path's
+                ``_sample``).
+
+        Returns:
+            actions (S, n) int64, log_probs (S, n) and values (S, n) float32 (fresh arrays).
+        """
+        S, H = self.S, self.H
+        np.matmul(x, self.w1, out=self._pre1)  # (S, n, 2H): both nets' first layers
+        np.tanh(self._pre1[..., :H], out=self._h1[:S, :, :H])
+        np.tanh(self._pre1[..., H:], out=self._h1[S:, :, :H])
+        np.matmul(self._h1, self.w2, out=self._pre2)
+        np.tanh(self._pre2, out=self._h2[..., :H])
+        np.matmul(self._h2, self.w3, out=self._out)
+        logits, values = self._out[:S], self._out[S:, :, 0].copy()
+        shifted = logits - logits.max(-1, keepdims=True)
+        log_softmax = shifted - np.log(np.exp(shifted).sum(-1, keepdims=True))
+        cdf = np.exp(log_softmax).cumsum(-1)
+        actions = (cdf <= uniforms[..., None]).sum(-1)
+        np.minimum(actions, self.A - 1, out=actions)
+        log_probs = np.take_along_axis(log_softmax, actions[..., None], 2)[..., 0]
+        return actions.astype(np.int64, copy=False), log_probs, values
+
+
+__all__ = ["RolloutPolicy"]

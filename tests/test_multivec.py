@@ -1,0 +1,149 @@
+"""All runs' env copies stepped as one batch (crop_marl.rl.multivec) give what each run's own
+native vec env gives, step for step: observations, rewards, dones and infos."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+from test_fastvec import assert_same_info
+
+from crop_marl.rl.multivec import MultiRunVecEnv
+from crop_marl.rl.vec import make_vec_env
+
+
+def _venvs(options: list[dict[str, Any]], n_envs: int, seeds: list[int]) -> list[Any]:
+    return [
+        make_vec_env(o, n_envs, seed, backend="native")
+        for o, seed in zip(options, seeds, strict=True)
+    ]
+
+
+def run_batch(
+    options: list[dict[str, Any]], steps: int, n_envs: int = 3, arrays: bool | None = True
+) -> dict[str, int]:
+    """Step S runs' vec envs one by one and as one batch with the same random actions, checking
+    every slot; returns counts of what was seen (so a test can tell it covered ends)."""
+    seeds = [11 * i + 3 for i in range(len(options))]
+    refs, mine = _venvs(options, n_envs, seeds), _venvs(options, n_envs, seeds)
+    ref_obs = np.stack([v.reset() for v in refs])
+    batch = MultiRunVecEnv(mine, np.stack([v.reset() for v in mine]))
+    if arrays is not None:
+        assert batch.arrays is arrays
+    assert np.array_equal(batch.obs, ref_obs)
+    rng = np.random.default_rng(0)
+    seen = {"dones": 0, "truncated": 0, "success": 0}
+    S, slots = batch.S, batch.slots
+    for t in range(steps):
+        actions = rng.integers(0, 4, size=(S, slots))
+        full = t % 2 == 0  # both forms of the infos
+        obs, rewards, dones, infos = batch.step(actions, full_infos=full)
+        for s, ref in enumerate(refs):
+            o, r, d, ref_infos = ref.step(actions[s])
+            where = f"{options[s]} step {t} run {s}"
+            assert obs.dtype == o.dtype and np.array_equal(obs[s], o), where
+            assert rewards.dtype == np.float32 and np.array_equal(rewards[s], r), where
+            assert np.array_equal(dones[s], d), where
+            if full:
+                assert len(infos[s]) == len(ref_infos), where
+                for i, (a, b) in enumerate(zip(infos[s], ref_infos, strict=True)):
+                    assert_same_info(a, b, f"{where} slot {i}")
+            else:
+                ended, ended_infos = infos[s]
+                assert ended == np.flatnonzero(d).tolist(), where
+                for i, info in zip(ended, ended_infos, strict=True):
+                    assert_same_info(info, ref_infos[i], f"{where} slot {i}")
+            seen["dones"] += int(d.sum())
+            seen["truncated"] += sum(bool(i.get("TimeLimit.truncated")) for i in ref_infos)
+            seen["success"] += sum(bool(i.get("is_success")) for i in ref_infos)
+    return seen
+
+
+@pytest.mark.parametrize("obs", ["full", "radius", "action", "object", "radius+action"])
+@pytest.mark.parametrize("env", ["HoleyGrid", "Mazes7", "Maze11"])
+def test_same_as_each_runs_vec_env(env: str, obs: str) -> None:
+    seen = run_batch([{"env": env, "observation": obs}] * 3, steps=250)
+    assert seen["dones"] > 10
+
+
+def test_step_limit_truncates_and_bootstraps() -> None:
+    seen = run_batch([{"env": "HoleyGrid", "observation": "radius", "max_steps": 6}] * 2, 200)
+    assert seen["truncated"] > 10
+
+
+def test_step_limit_terminate() -> None:
+    options = {
+        "env": "HoleyGrid",
+        "observation": "radius",
+        "max_steps": 6,
+        "step_limit": "terminate",
+    }
+    seen = run_batch([options] * 2, 200)
+    assert seen["dones"] > 10 and seen["truncated"] == 0
+
+
+def test_random_starts_fresh_mazes_and_rho() -> None:
+    run_batch([{"env": "HoleyGrid", "observation": "radius", "random_start": True}] * 2, 200)
+    fresh = {"env": "Mazes", "size": 7, "pool_size": 0, "observation": "object"}
+    run_batch([fresh, {**fresh, "observation": "object"}], 200)
+    run_batch([{"env": "Maze11", "observation": {"type": "radius", "rho": [3, 1]}}] * 2, 200)
+
+
+def test_runs_of_different_envs_share_a_batch() -> None:
+    """One batch may hold runs on grids of different sizes (same observation size)."""
+    seen = run_batch(
+        [
+            {"env": "HoleyGrid", "observation": "radius"},
+            {"env": "Mazes11", "observation": "radius"},
+        ],
+        steps=300,
+    )
+    assert seen["dones"] > 10
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"env": "HoleyGrid_2a", "observation": "radius"},
+        {"env": "HoleyGrid", "observation": "rad"},
+    ],
+)
+def test_per_copy_path(options: dict[str, Any]) -> None:
+    """Several agents or a stochastic observation: each run's vec env, stepped as before."""
+    seen = run_batch([options] * 2, steps=200, arrays=False)
+    assert seen["dones"] > 5
+
+
+def test_keep_drops_runs() -> None:
+    options = {"env": "Mazes7", "observation": "radius"}
+    seeds = [1, 2, 3]
+    refs, mine = _venvs([options] * 3, 2, seeds), _venvs([options] * 3, 2, seeds)
+    for v in refs:
+        v.reset()
+    batch = MultiRunVecEnv(mine, np.stack([v.reset() for v in mine]))
+    rng = np.random.default_rng(1)
+    for t in range(120):
+        if t == 40:
+            batch.keep([0, 2])
+            refs = [refs[0], refs[2]]
+        actions = rng.integers(0, 4, size=(batch.S, batch.slots))
+        obs, rewards, dones, _ = batch.step(actions)
+        for s, ref in enumerate(refs):
+            o, r, d, _ = ref.step(actions[s])
+            assert np.array_equal(obs[s], o) and np.array_equal(rewards[s], r), t
+
+
+def test_bad_arguments() -> None:
+    venvs = _venvs([{"env": "HoleyGrid", "observation": "radius"}], 2, [0])
+    obs = np.stack([v.reset() for v in venvs])
+    with pytest.raises(ValueError, match="at least one"):
+        MultiRunVecEnv([], obs)
+    with pytest.raises(ValueError, match="obs must have shape"):
+        MultiRunVecEnv(venvs, obs[0])
+    batch = MultiRunVecEnv(venvs, obs)
+    with pytest.raises(ValueError, match="actions must have shape"):
+        batch.step(np.zeros(2, dtype=np.int64))
+    other = _venvs([{"env": "HoleyGrid", "observation": "full"}], 2, [0])
+    with pytest.raises(ValueError, match="share slots and observation shape"):
+        MultiRunVecEnv([*venvs, *other], obs)
