@@ -96,10 +96,19 @@ def test_runs_that_stop_early_leave_the_batch(monkeypatch: pytest.MonkeyPatch) -
     assert [r.model.num_timesteps for r in fast] == budgets
 
 
-def test_numpy_forward_trains_as_torch_up_to_rounding() -> None:
+@pytest.mark.parametrize(
+    ("env", "options"),
+    [
+        ("HoleyGrid", {}),
+        ("HoleyGrid", {"critic": "full"}),  # an asymmetric critic: its own input
+        ("HoleyGrid_2a", {"algo": "mappo"}),  # state() and the agent's index
+        ("HoleyGrid_2a", {"algo": "mappo", "shared_parameters": False}),
+    ],
+)
+def test_numpy_forward_trains_as_torch_up_to_rounding(env: str, options: dict[str, Any]) -> None:
     """The numpy rollout pass: the same episodes (no draw lands within rounding of a boundary in
-    this run) and parameters equal to float32 rounding."""
-    a, b = _runs("HoleyGrid", "radius", range(4)), _runs("HoleyGrid", "radius", range(4))
+    these runs) and parameters equal to float32 rounding, with a critic input of its own too."""
+    a, b = _runs(env, "radius", range(4), **options), _runs(env, "radius", range(4), **options)
     _train(a, "numpy")
     _train(b, "torch")
     assert _fingerprint(a) == _fingerprint(b)
@@ -108,22 +117,29 @@ def test_numpy_forward_trains_as_torch_up_to_rounding() -> None:
             torch.testing.assert_close(p, q, rtol=0, atol=1e-5)
 
 
-def test_rollout_policy_matches_the_stack() -> None:
+@pytest.mark.parametrize("critic_dim", [None, 65])
+def test_rollout_policy_matches_the_stack(critic_dim: int | None) -> None:
     S, n, D, A = 5, 4, 25, 4
-    stack = StackedActorCritic(S, D, A, "cpu")
+    stack = StackedActorCritic(S, D, A, "cpu", critic_dim=critic_dim)
     gen = torch.Generator().manual_seed(0)
     with torch.no_grad():
         stack.theta.copy_(torch.randn(stack.theta.shape, generator=gen) * 0.3)
     policy = RolloutPolicy(stack, n)
     rng = np.random.default_rng(0)
     mismatched = 0
+    xc = None
     for _ in range(200):
         x = np.ones((S, n, D + 1), dtype=np.float32)
         x[..., :D] = rng.integers(-1, 6, size=(S, n, D))
+        if critic_dim:
+            xc = np.ones((S, n, critic_dim + 1), dtype=np.float32)
+            xc[..., :critic_dim] = rng.integers(-1, 6, size=(S, n, critic_dim))
         u = rng.random((S, n), dtype=np.float32)
-        actions, log_probs, values = policy.act(x, u)
+        actions, log_probs, values = policy.act(x, u, xc)
         with torch.no_grad():
-            logits, ref_values = stack.forward(torch.from_numpy(x))
+            logits, ref_values = stack.forward(
+                torch.from_numpy(x), None if xc is None else torch.from_numpy(xc)
+            )
             ref_actions, ref_log_probs = _sample(logits, torch.from_numpy(u))
         np.testing.assert_allclose(values, ref_values.numpy(), rtol=1e-5, atol=1e-5)
         mismatched += int((actions != ref_actions.numpy()).sum())
@@ -135,8 +151,13 @@ def test_rollout_policy_matches_the_stack() -> None:
     # the parameters are read in place: an update shows in the next step
     with torch.no_grad():
         stack.theta.mul_(0.5)
-        _, ref_values = stack.forward(torch.from_numpy(x))
-    np.testing.assert_allclose(policy.act(x, u)[2], ref_values.numpy(), rtol=1e-5, atol=1e-5)
+        _, ref_values = stack.forward(
+            torch.from_numpy(x), None if xc is None else torch.from_numpy(xc)
+        )
+    np.testing.assert_allclose(policy.act(x, u, xc)[2], ref_values.numpy(), rtol=1e-5, atol=1e-5)
+    if critic_dim:
+        with pytest.raises(ValueError, match="pass critic_x"):
+            policy.act(x, u)
 
 
 def test_bad_rollout_forward() -> None:

@@ -16,8 +16,9 @@ several such runs together. What the runs share is stepped as one batch:
   gives; SB3's episode-info buffer and the timeout bootstrap read only the slots that ended;
 - **rollout forward passes**: on the CPU one numpy pass and one draw per step for every run and
   slot (:class:`~crop_marl.rl.rollout_policy.RolloutPolicy`, into preallocated buffers; torch's
-  arithmetic up to float32 rounding); ``BatchTrainer(rollout_forward="torch")``, on CUDA, with a
-  critic input of its own or ``deterministic = "portable"``: the stack's torch pass.
+  arithmetic up to float32 rounding; a critic input of its own included);
+  ``BatchTrainer(rollout_forward="torch")``, on CUDA or with ``deterministic = "portable"``: the
+  stack's torch pass.
 
 Everything else of a run is SB3's own, on an SB3 model built per run exactly as
 :func:`crop_marl.rl.train.train` builds it (same seed, so the same initial parameters): its
@@ -423,7 +424,11 @@ class BatchTrainer:
             if host is not None and policy is not None:  # numpy, on the buffers' memory
                 x = host["obs"][t]
                 x[..., :D] = obs
-                actions, log_probs, values = policy.act(x, host["uniforms"][t])
+                xc = None
+                if C:
+                    xc = host["critic_obs"][t]
+                    xc[..., :C] = self._to_nets(self.critic_obs)
+                actions, log_probs, values = policy.act(x, host["uniforms"][t], xc)
                 host["actions"][t], host["values"][t], host["log_probs"][t] = (
                     actions,
                     values,
@@ -478,11 +483,11 @@ class BatchTrainer:
         return self._finish_rollout(buf)
 
     def _rollout_policy(self) -> RolloutPolicy | None:
-        """The numpy rollout step for the current stack; None: the torch path (on CUDA, with a
-        critic input of its own, for ``deterministic = "portable"`` runs, whose bits must not
-        depend on numpy's CPU-dispatched kernels, or asked for with ``rollout_forward="torch"``)."""
+        """The numpy rollout step for the current stack; None: the torch path (on CUDA, for
+        ``deterministic = "portable"`` runs, whose bits must not depend on numpy's CPU-dispatched
+        kernels, or asked for with ``rollout_forward="torch"``)."""
         portable = determinism.wants_portable(r.config for r in self.runs)
-        if self.rollout_forward != "numpy" or self.device.type != "cpu" or self.critic_dim:
+        if self.rollout_forward != "numpy" or self.device.type != "cpu":
             return None
         return None if portable else RolloutPolicy(self.stack, self.m)
 
@@ -673,8 +678,8 @@ class _Collected:
 
     def host(self) -> dict[str, NDArray[Any]]:
         """numpy views of the CPU tensors (the rollout's numpy path writes through them)."""
-        names = ("obs", "actions", "values", "log_probs", "uniforms")
-        return {name: getattr(self, name).numpy() for name in names}
+        names = ("obs", "actions", "values", "log_probs", "uniforms", "critic_obs")
+        return {n: getattr(self, n).numpy() for n in names if getattr(self, n) is not None}
 
     def keep(self, runs: list[int], nets: list[int]) -> None:
         index = torch.as_tensor(nets, device=self.obs.device)

@@ -1,8 +1,9 @@
 """The rollout's forward pass and action draws in numpy, on the stacked networks' own memory.
 
 In a rollout every step evaluates S tiny actor-critics on a few observations each: (S, n, D + 1)
-inputs through :class:`~crop_marl.rl.stacked.StackedActorCritic`'s three stacked layers, then
-one categorical draw per slot. At these sizes the cost is per call, not arithmetic, and a numpy
+inputs through :class:`~crop_marl.rl.stacked.StackedActorCritic`'s three stacked layers (with a
+critic input of its own, MAPPO's ``state()`` or the full observation, the value nets' first layer
+reads (S, n, C + 1) inputs of their own), then one categorical draw per slot. At these sizes the cost is per call, not arithmetic, and a numpy
 call costs a fraction of a torch call (no dispatcher, no autograd bookkeeping), so on the CPU
 :class:`RolloutPolicy` computes the step in numpy, reading the parameters through numpy views of
 the stack's ``theta`` (the optimizer updates them in place, so the views stay current) and writing
@@ -33,19 +34,23 @@ class RolloutPolicy:
     def __init__(self, stack: StackedActorCritic, n: int):
         if stack.device.type != "cpu":
             raise ValueError(f"RolloutPolicy needs a CPU stack, got device {stack.device}")
-        if getattr(stack, "C", None) is not None:
-            raise ValueError("RolloutPolicy reads the stacked layout without a critic input")
         S, H, A = stack.S, stack.H, stack.A
         self.S, self.H, self.A, self.n = S, H, A, n
         self.w1, self.w2, self.w3 = (w.detach().numpy() for w in (stack.w1, stack.w2, stack.w3))
-        self._pre1 = np.empty((S, n, 2 * H), dtype=np.float32)
+        # the value nets' own first layer (S, C + 1, H) when the critic reads an input of its own
+        self.w1v = None if stack.w1v is None else stack.w1v.detach().numpy()
+        # first layers' products: both nets' at once (S, n, 2H), or each its own (2, S, n, H)
+        self._pre1 = np.empty((S, n, 2 * H) if self.w1v is None else (2, S, n, H), np.float32)
         self._h1 = np.ones((2 * S, n, H + 1), dtype=np.float32)  # last column: the bias input
         self._pre2 = np.empty((2 * S, n, H), dtype=np.float32)
         self._h2 = np.ones((2 * S, n, H + 1), dtype=np.float32)
         self._out = np.empty((2 * S, n, A), dtype=np.float32)
 
     def act(
-        self, x: NDArray[np.float32], uniforms: NDArray[np.float32]
+        self,
+        x: NDArray[np.float32],
+        uniforms: NDArray[np.float32],
+        critic_x: NDArray[np.float32] | None = None,
     ) -> tuple[NDArray[np.int64], NDArray[np.float32], NDArray[np.float32]]:
         """Actions, their log-probabilities and the values of one step.
 
@@ -53,14 +58,25 @@ class RolloutPolicy:
             x: (S, n, D + 1) float32 observations with a last column of ones.
             uniforms: (S, n) float32 in [0, 1), one per draw (inverse CDF, as the torch path's
                 ``_sample``).
+            critic_x: (S, n, C + 1) float32 critic inputs with a last column of ones; needed
+                exactly when the stack's critic reads an input of its own.
 
         Returns:
             actions (S, n) int64, log_probs (S, n) and values (S, n) float32 (fresh arrays).
         """
         S, H = self.S, self.H
-        np.matmul(x, self.w1, out=self._pre1)  # (S, n, 2H): both nets' first layers
-        np.tanh(self._pre1[..., :H], out=self._h1[:S, :, :H])
-        np.tanh(self._pre1[..., H:], out=self._h1[S:, :, :H])
+        if self.w1v is None:
+            np.matmul(x, self.w1, out=self._pre1)  # (S, n, 2H): both nets' first layers
+            np.tanh(self._pre1[..., :H], out=self._h1[:S, :, :H])
+            np.tanh(self._pre1[..., H:], out=self._h1[S:, :, :H])
+        else:
+            if critic_x is None:
+                raise ValueError("this stack's critic reads an input of its own: pass critic_x")
+            pre_pi, pre_vf = self._pre1[0], self._pre1[1]  # (S, n, H) each
+            np.matmul(x, self.w1, out=pre_pi)
+            np.tanh(pre_pi, out=self._h1[:S, :, :H])
+            np.matmul(critic_x, self.w1v, out=pre_vf)
+            np.tanh(pre_vf, out=self._h1[S:, :, :H])
         np.matmul(self._h1, self.w2, out=self._pre2)
         np.tanh(self._pre2, out=self._h2[..., :H])
         np.matmul(self._h2, self.w3, out=self._out)
