@@ -13,25 +13,34 @@ from crop_marl.rl.multivec import MultiRunVecEnv
 from crop_marl.rl.vec import make_vec_env
 
 
-def _venvs(options: list[dict[str, Any]], n_envs: int, seeds: list[int]) -> list[Any]:
+def _venvs(
+    options: list[dict[str, Any]], n_envs: int, seeds: list[int], critic: str = "observation"
+) -> list[Any]:
     return [
-        make_vec_env(o, n_envs, seed, backend="native")
+        make_vec_env(o, n_envs, seed, backend="native", critic=critic)
         for o, seed in zip(options, seeds, strict=True)
     ]
 
 
 def run_batch(
-    options: list[dict[str, Any]], steps: int, n_envs: int = 3, arrays: bool | None = True
+    options: list[dict[str, Any]],
+    steps: int,
+    n_envs: int = 3,
+    arrays: bool | None = True,
+    critic: str = "observation",
 ) -> dict[str, int]:
     """Step S runs' vec envs one by one and as one batch with the same random actions, checking
-    every slot; returns counts of what was seen (so a test can tell it covered ends)."""
+    every slot (and the critic inputs); returns counts of what was seen (so a test can tell it
+    covered ends)."""
     seeds = [11 * i + 3 for i in range(len(options))]
-    refs, mine = _venvs(options, n_envs, seeds), _venvs(options, n_envs, seeds)
+    refs = _venvs(options, n_envs, seeds, critic)
+    mine = _venvs(options, n_envs, seeds, critic)
     ref_obs = np.stack([v.reset() for v in refs])
     batch = MultiRunVecEnv(mine, np.stack([v.reset() for v in mine]))
     if arrays is not None:
         assert batch.arrays is arrays
     assert np.array_equal(batch.obs, ref_obs)
+    assert np.array_equal(batch.critic_obs, np.stack([v.venv.critic_obs for v in refs]))
     rng = np.random.default_rng(0)
     seen = {"dones": 0, "truncated": 0, "success": 0}
     S, slots = batch.S, batch.slots
@@ -45,6 +54,9 @@ def run_batch(
             assert obs.dtype == o.dtype and np.array_equal(obs[s], o), where
             assert rewards.dtype == np.float32 and np.array_equal(rewards[s], r), where
             assert np.array_equal(dones[s], d), where
+            critic_obs = ref.venv.critic_obs
+            assert batch.critic_obs.dtype == critic_obs.dtype, where
+            assert np.array_equal(batch.critic_obs[s], critic_obs), where
             if full:
                 assert len(infos[s]) == len(ref_infos), where
                 for i, (a, b) in enumerate(zip(infos[s], ref_infos, strict=True)):
@@ -65,6 +77,34 @@ def run_batch(
 def test_same_as_each_runs_vec_env(env: str, obs: str) -> None:
     seen = run_batch([{"env": env, "observation": obs}] * 3, steps=250)
     assert seen["dones"] > 10
+
+
+@pytest.mark.parametrize("critic", ["state", "full"])
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"env": "HoleyGrid", "observation": "radius"},
+        {"env": "HoleyGrid", "observation": "object", "max_steps": 8},
+        {"env": "Mazes7", "observation": "action", "random_start": True},
+        {"env": "Maze9", "observation": "full", "max_steps": 6, "step_limit": "terminate"},
+    ],
+)
+def test_critic_inputs_on_the_array_path(options: dict[str, Any], critic: str) -> None:
+    """A critic input of its own (MAPPO's state, the asymmetric critic's Full) is stepped as
+    arrays too, with the same inputs and terminal inputs as each run's vec env."""
+    seen = run_batch([options] * 3, steps=250, critic=critic)
+    assert seen["dones"] > 10
+
+
+def test_runs_with_other_critic_inputs_do_not_share_a_batch() -> None:
+    options = [
+        {"env": "HoleyGrid", "observation": "radius"},
+        {"env": "Maze11", "observation": "radius"},
+    ]
+    venvs = [make_vec_env(o, 2, 0, backend="native", critic="state") for o in options]
+    obs = np.stack([v.reset() for v in venvs])
+    with pytest.raises(ValueError, match="share their critic input"):
+        MultiRunVecEnv(venvs, obs)
 
 
 def test_step_limit_truncates_and_bootstraps() -> None:
@@ -102,6 +142,7 @@ def test_runs_of_different_envs_share_a_batch() -> None:
     assert seen["dones"] > 10
 
 
+@pytest.mark.parametrize("critic", ["observation", "state"])
 @pytest.mark.parametrize(
     "options",
     [
@@ -109,9 +150,9 @@ def test_runs_of_different_envs_share_a_batch() -> None:
         {"env": "HoleyGrid", "observation": "rad"},
     ],
 )
-def test_per_copy_path(options: dict[str, Any]) -> None:
+def test_per_copy_path(options: dict[str, Any], critic: str) -> None:
     """Several agents or a stochastic observation: each run's vec env, stepped as before."""
-    seen = run_batch([options] * 2, steps=200, arrays=False)
+    seen = run_batch([options] * 2, steps=200, arrays=False, critic=critic)
     assert seen["dones"] > 5
 
 

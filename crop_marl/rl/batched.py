@@ -354,7 +354,7 @@ class BatchTrainer:
         return float(np.mean(values[s * self.P : (s + 1) * self.P]))
 
     def _critic_now(self) -> NDArray[np.int8]:
-        return np.stack([np.array(r.venv.venv.critic_obs) for r in self.runs])
+        return self.envs.critic_obs
 
     def _store(self, s: int) -> None:
         """Run ``s``'s networks into its SB3 model(s)."""

@@ -18,6 +18,8 @@ How a step is computed depends on the env:
   Full: the grid with the agent drawn in; other types, e.g. Object, through a per-run memo of
   (layout, cell) → observation). A reset draws the layout and starts from the copy's generator
   through :meth:`~crop_marl.gridworld.core.GridCore.draw_start`, and a fixed start draws nothing;
+  a critic input of its own (``critic = "state"`` or ``"full"``, on grids of one shape) is read
+  off the same canvas: the static cells, and the agent's cell while it is on the grid;
 - **per copy** (several agents or a stochastic observation such as RAD): each run's vec env is
   stepped as before.
 
@@ -65,13 +67,19 @@ included where the copy's episode ended)."""
 
 def array_path(natives: Sequence[NativeVecEnv]) -> bool:
     """Whether :class:`MultiRunVecEnv` steps these vec envs as arrays (one agent, deterministic
-    observations, no critic input of their own) rather than each on its own."""
+    observations; a critic input of their own only on grids of one shape) rather than each on
+    its own."""
     return all(
         v.n_agents == 1
-        and not getattr(v, "critic_dim", 0)
         and not v.envs[0].core.observation.stochastic
+        and (not v.critic_dim or _one_shape(v.envs[0].core))
         for v in natives
     )
+
+
+def _one_shape(core: Any) -> bool:
+    """Whether every layout of ``core`` has the shape of its state (and Full) space."""
+    return all(layout.shape == core.full_space.shape for layout in core.layouts)
 
 
 class MultiRunVecEnv:
@@ -84,6 +92,8 @@ class MultiRunVecEnv:
 
     Attributes:
         obs: (S, slots, *obs_shape) the observations after the last reset or step.
+        critic_obs: (S, slots, critic_dim) int8 the critic inputs after the last reset or step,
+            as each run's ``NativeVecEnv.critic_obs`` (critic_dim 0 without a critic input).
         arrays: whether the copies are stepped as arrays (else each run's vec env is stepped).
     """
 
@@ -112,9 +122,17 @@ class MultiRunVecEnv:
             raise ValueError(
                 f"obs must have shape {(self.S, self.slots, *self.obs_shape)}, got {self.obs.shape}"
             )
+        self.critic, self.critic_dim = first.critic, first.critic_dim
+        if any((v.critic, v.critic_dim) != (self.critic, self.critic_dim) for v in natives):
+            raise ValueError("venvs must share their critic input (critic and critic_dim)")
+        self.critic_obs = self._natives_critic()
         self.arrays = array_path(natives)
         if self.arrays:
             self._adopt()
+
+    def _natives_critic(self) -> NDArray[np.int8]:
+        """(S, slots, critic_dim) the runs' own vec envs' critic inputs (the per-copy path's)."""
+        return np.stack([np.array(v.critic_obs) for v in self.natives])
 
     # -- the array path: state ----------------------------------------------------------------
 
@@ -161,6 +179,11 @@ class MultiRunVecEnv:
         for k, core in enumerate(self.cores):
             if self.fixed[k]:
                 self._start[k] = self._flat_cell(core.layout.starts[0])
+        if self.critic_dim:  # the layout's cells in the canvas, row-major (one shape)
+            rows, cols = self.cores[0].full_space.shape
+            grid = [(r + m) * self.PC + c + m for r in range(rows) for c in range(cols)]
+            self._grid_cells = np.array(grid, dtype=np.int64)
+            self._grid_cols = cols
         self.returns = np.concatenate([mon.episode_returns for mon in self.monitors])
         self.lengths = np.concatenate([mon.episode_lengths for mon in self.monitors])
         self._t_start = [mon.t_start for mon in self.monitors]
@@ -198,6 +221,32 @@ class MultiRunVecEnv:
         out = np.empty((n, *self.obs_shape), dtype=self.dtype)
         for i, k in enumerate(range(self.C) if copies is None else copies.tolist()):
             out[i] = self._memo_observe(k)
+        return out
+
+    def _observe_critic(
+        self, copies: NDArray[np.intp] | None = None, alive: NDArray[np.bool_] | None = None
+    ) -> NDArray[np.int8]:
+        """(len(copies), critic_dim) the copies' critic inputs (None: every copy), as
+        ``NativeVecEnv`` gives them: ``"state"``, the static cells, a plane that is 1 on the agent's
+        cell while it is ``alive`` (None: every copy's agent is) and the agent's one-hot index;
+        ``"full"``, the grid with the agent drawn in, all 0 once it has left."""
+        base, pos = self._base, self.pos
+        if copies is not None:
+            base, pos = base[copies], pos[copies]
+        n, rc = len(pos), len(self._grid_cells)
+        grid = self._flat[base[:, None] + self._grid_cells]  # (n, rows·cols) static codes
+        r, c = np.divmod(pos, self.PC)
+        cell = (r - self.m) * self._grid_cols + (c - self.m)  # the agent's cell in the grid
+        on = np.arange(n) if alive is None else np.flatnonzero(alive)
+        if self.critic == "full":
+            grid[on, cell[on]] = AGENT
+            if alive is not None:
+                grid[~alive] = 0
+            return grid
+        out = np.zeros((n, self.critic_dim), dtype=np.int8)
+        out[:, :rc] = grid
+        out[on, rc + cell[on]] = 1
+        out[:, -1] = 1  # agent 0's one-hot index
         return out
 
     def _memo_observe(self, k: int) -> NDArray[Any]:
@@ -239,7 +288,10 @@ class MultiRunVecEnv:
                 f"actions must have shape {(self.S, self.slots)} (runs, slots), got {actions.shape}"
             )
         if not self.arrays:
-            return self._step_each(actions, full_infos)
+            stepped = self._step_each(actions, full_infos)
+            if self.critic_dim:
+                self.critic_obs = self._natives_critic()
+            return stepped
         # the engine's one-agent step (GridWorld._step_one) for every copy at once
         target = self.pos + self._moves[actions.reshape(-1)]
         cell = self._flat[self._base + target]
@@ -253,6 +305,8 @@ class MultiRunVecEnv:
             terminated, truncated = terminated | limit, truncated & ~limit
         dones = terminated | truncated
         obs = self._observe()
+        # an agent leaves the grid on a Goal or a Hole (not at the step limit)
+        critic = self._observe_critic(alive=~_ENDS[cell]) if self.critic_dim else None
         self.returns += rewards
         self.lengths += 1
         ended = np.flatnonzero(dones)
@@ -261,7 +315,13 @@ class MultiRunVecEnv:
         if len(ended):
             ended_infos = self._end(ended, cell[ended], truncated[ended], obs[ended])
             obs[ended] = self._observe(ended)
+            if critic is not None:
+                for info, last in zip(ended_infos, critic[ended], strict=True):
+                    info["terminal_critic_observation"] = last
+                critic[ended] = self._observe_critic(ended)
         self.obs = obs.reshape(S, n, *self.obs_shape)
+        if critic is not None:
+            self.critic_obs = critic.reshape(S, n, self.critic_dim)
         out_rewards, out_dones = rewards.reshape(S, n), dones.reshape(S, n)
         if full_infos:
             infos: list[Any] = [[_running_info() for _ in range(n)] for _ in range(S)]
@@ -345,6 +405,7 @@ class MultiRunVecEnv:
         self.monitors = [self.monitors[s] for s in runs]
         self.natives = [self.natives[s] for s in runs]
         self.obs = self.obs[runs]
+        self.critic_obs = self.critic_obs[runs]
         old_S, self.S = self.S, len(runs)
         if not self.arrays:
             return
