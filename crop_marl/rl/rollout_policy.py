@@ -3,8 +3,9 @@
 In a rollout every step evaluates S tiny actor-critics on a few observations each: (S, n, D + 1)
 inputs through :class:`~crop_marl.rl.stacked.StackedActorCritic`'s three stacked layers (with a
 critic input of its own, MAPPO's ``state()`` or the full observation, the value nets' first layer
-reads (S, n, C + 1) inputs of their own), then one categorical draw per slot. At these sizes the cost is per call, not arithmetic, and a numpy
-call costs a fraction of a torch call (no dispatcher, no autograd bookkeeping), so on the CPU
+reads (S, n, C + 1) inputs of their own), then one categorical draw per slot. At these sizes the
+cost is per call, not arithmetic, and a numpy call costs a fraction of a torch call (no
+dispatcher, no autograd bookkeeping), so on the CPU
 :class:`RolloutPolicy` computes the step in numpy, reading the parameters through numpy views of
 the stack's ``theta`` (the optimizer updates them in place, so the views stay current) and writing
 into preallocated buffers.
