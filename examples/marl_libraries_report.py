@@ -76,22 +76,26 @@ BATCH = {"n_steps": 625, "n_epochs": 8, "batch_size": 1000}
 PACKAGE = {"ppo": {}, "ppobatch": {**BATCH, "ent_coef": 0.01}, "ppobatchent0": BATCH, "mappo": {}}
 
 
-def package_rows(runs: Path, csv_dir: Path, seeds: int = 3) -> None:
-    """Train this package's rows (:data:`PACKAGE`, both observations, ``seeds`` seeds each, the
-    batched trainer) into ``runs`` (resumable) and export their curves to ``csv_dir``."""
+def package_rows(
+    runs: Path, csv_dir: Path, seeds: int = 3, frames: int = FRAMES, rows: list[str] | None = None
+) -> None:
+    """Train this package's rows (:data:`PACKAGE`, or those named in ``rows``; both observations,
+    ``seeds`` seeds each, the batched trainer, ``frames`` env-agent frames) into ``runs``
+    (resumable) and export their curves to ``csv_dir``."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     from crop_marl.rl.batched import train_batch
     from crop_marl.rl.train import RunConfig
 
     csv_dir.mkdir(parents=True, exist_ok=True)
-    for (algo, hyperparams), observation in itertools.product(PACKAGE.items(), OBSERVATIONS):
+    chosen = {name: h for name, h in PACKAGE.items() if rows is None or name in rows}
+    for (algo, hyperparams), observation in itertools.product(chosen.items(), OBSERVATIONS):
         rollout = hyperparams.get("n_steps", 2048) * 4 * 2
         configs = [
             RunConfig(
                 env=ENV,
                 observation=observation,
-                steps=FRAMES - FRAMES % rollout,
+                steps=frames - frames % rollout,
                 seed=s,
                 trainer="batched",
                 algo="mappo" if algo == "mappo" else "ppo",  # MAPPO: its critic reads state()
@@ -204,7 +208,7 @@ def table(curves) -> str:
     return "\n".join(lines) + "\n"
 
 
-def figure(curves, out: Path) -> None:
+def figure(curves, out: Path, frames: int = FRAMES) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -229,7 +233,7 @@ def figure(curves, out: Path) -> None:
         ax.axhline(THRESHOLD, color="grey", ls=":", lw=1)
         ax.set_title(f"{ENV}, {OBSERVATIONS[observation]}")
         ax.set_xlabel("env-agent frames")
-        ax.set_xlim(0, FRAMES)
+        ax.set_xlim(0, frames)
         ax.set_ylim(-110, 50)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("mean training episode return (agent-mean)")
@@ -248,18 +252,21 @@ def main() -> None:
     p.add_argument("runs", type=Path)
     p.add_argument("csv_dir", type=Path)
     p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--frames", type=int, default=FRAMES, help="env-agent frames per run")
+    p.add_argument("--rows", nargs="+", choices=list(PACKAGE), help="only these rows")
     r = sub.add_parser("report", help="curves.png and table.md from the CSVs")
     r.add_argument("csv_dir", type=Path)
     r.add_argument("out", type=Path)
+    r.add_argument("--frames", type=int, default=FRAMES, help="the budget: the x axis's end")
     args = parser.parse_args()
     if args.command == "package":
-        package_rows(args.runs, args.csv_dir, args.seeds)
+        package_rows(args.runs, args.csv_dir, args.seeds, args.frames, args.rows)
         return
     curves = read_curves(args.csv_dir)
     if not curves:
         raise SystemExit(f"error: no curve CSVs in {args.csv_dir}")
     args.out.mkdir(parents=True, exist_ok=True)
-    figure(curves, args.out / "curves.png")
+    figure(curves, args.out / "curves.png", args.frames)
     (args.out / "table.md").write_text(table(curves))
     print(table(curves))
 
