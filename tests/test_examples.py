@@ -3,7 +3,7 @@
 Each is skipped where its library is absent; CI installs them (``crop-marl[examples]``, in
 ``make setup``). The training tests run the examples as scripts in a fresh interpreter, as a user
 runs them, on a shorter budget than their default, for a seed whose curve the report measured
-(examples/reports/marl_libraries/*.csv; seeded runs repeat their curve), and assert that the last
+(examples/reports/marl_libraries/; seeded runs repeat their curve), and assert that the last
 line's return rose above 0: random play gives about -60, and a run in the report's "-100 trap"
 (agents that walk into walls until the step limit) about -100.
 """
@@ -138,6 +138,15 @@ def test_benchmarl_learns_on_holeygrid_2a(algorithm: str):
 def test_rllib_ppo_with_one_policy_per_agent_learns():
     # seed 2 measured: 21.4 at 40,000 frames (32.1 at the example's 50,000)
     out = run_example("rllib_ppo.py", "--frames", "40000", "--seed", "2")
+    assert final_return(out) > 0
+
+
+@pytest.mark.slow
+@needs("tianshou")
+def test_tianshou_ppo_learns_the_one_agent_grid():
+    # seed 0 measured: 29.5 at 49,152 env steps (six rollouts of 4 x 2,048), 39.3 at 81,920
+    out = run_example("tianshou_ppo.py", "--steps", "49152", "--seed", "0")
+    assert re.search(rf"crop_marl/HoleyGridShift-v0: greedy return {NUMBER}", out)
     assert final_return(out) > 0
 
 
