@@ -59,10 +59,25 @@ observation = "full"
 TIMING_COLUMNS = ("wall_time", "eval_seconds")  # metrics.csv's only columns that may differ
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def _free_ports(count: int, taken: set[int]) -> list[int]:
+    """``count`` distinct free ports, none in ``taken``. The sockets are held open together while
+    picking: a port picked and released one at a time can be handed out again (CI once gave the
+    same port to two of a node's agents, and Ray refused to start)."""
+    held: list[socket.socket] = []
+    ports: list[int] = []
+    try:
+        while len(ports) < count:
+            s = socket.socket()
+            held.append(s)
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+            if port not in taken:
+                ports.append(port)
+    finally:
+        for s in held:
+            s.close()
+    taken.update(ports)
+    return ports
 
 
 class TwoNodeCluster:
@@ -76,12 +91,14 @@ class TwoNodeCluster:
 
     def __init__(self, root: Path) -> None:
         self.root = root  # short: Ray's socket paths must stay under 108 bytes
-        self.port = _free_port()
+        self.taken: set[int] = set()  # every port given to either node, never given twice
+        (self.port,) = _free_ports(1, self.taken)
         self.address = f"127.0.0.1:{self.port}"
         self.nodes: dict[str, subprocess.Popen[bytes]] = {}
         self.task_tmp: dict[str, Path] = {}
 
     def start(self, name: str, *args: str) -> None:
+        agent_http, agent_grpc, runtime_env, metrics = _free_ports(4, self.taken)
         tmp = self.root / f"{name}-tmp"
         tmp.mkdir()
         self.task_tmp[name] = tmp
@@ -107,10 +124,10 @@ class TwoNodeCluster:
             f"--temp-dir={self.root / 'ray'}",
             "--min-worker-port=0",  # any free port, not Ray's shared default range
             "--max-worker-port=0",
-            f"--dashboard-agent-listen-port={_free_port()}",
-            f"--dashboard-agent-grpc-port={_free_port()}",
-            f"--runtime-env-agent-port={_free_port()}",
-            f"--metrics-export-port={_free_port()}",
+            f"--dashboard-agent-listen-port={agent_http}",
+            f"--dashboard-agent-grpc-port={agent_grpc}",
+            f"--runtime-env-agent-port={runtime_env}",
+            f"--metrics-export-port={metrics}",
             *args,
         ]
         with open(self.root / f"{name}.log", "wb") as log:
@@ -119,13 +136,14 @@ class TwoNodeCluster:
             )
 
     def start_head(self) -> None:
+        dashboard, client_server = _free_ports(2, self.taken)
         self.start(
             "head",
             "--head",
             f"--port={self.port}",
             "--include-dashboard=false",
-            f"--dashboard-port={_free_port()}",
-            f"--ray-client-server-port={_free_port()}",
+            f"--dashboard-port={dashboard}",
+            f"--ray-client-server-port={client_server}",
         )
         self._wait(lambda: (self.root / "ray" / "ray_current_cluster").is_file(), "the head")
 
