@@ -326,3 +326,71 @@ def test_sb3_policy_draws_the_same_actions_as_predict(untrained_ppo) -> None:
         expected, _ = untrained_ppo.predict(batch, deterministic=deterministic)
         torch.manual_seed(3)
         assert sb3_policy(untrained_ppo)(batch, deterministic).tolist() == expected.tolist()
+
+
+# --- one agent: the array path plays what the cores play -----------------------------------------
+
+
+def order_sensitive(batch: np.ndarray, deterministic: bool) -> np.ndarray:
+    """:func:`hashed`, with a third of its actions drawn from torch's generator: the draws
+    follow the batch's rows, so a batch in another order or of another size changes the
+    episodes."""
+    actions = hashed(batch, True)
+    flip = (torch.rand(len(batch)) < 0.3).numpy()
+    actions[flip] = torch.randint(0, 4, (int(flip.sum()),)).numpy()
+    return actions
+
+
+@pytest.mark.parametrize(
+    ("env_options", "episodes", "parallel"),
+    [
+        ({"env": "HoleyGrid", "observation": "radius"}, 12, 5),
+        ({"env": "HoleyGridShift", "observation": "action", "random_start": True}, 30, 7),
+        ({"env": "Mazes7", "observation": "radius", "random_start": True}, 100, 128),
+        ({"env": "Mazes11", "observation": "full"}, 100, 32),
+        (
+            {"env": "Maze11", "observation": {"type": "object", "eta": 2}, "random_start": True},
+            40,
+            9,
+        ),
+        (
+            {
+                "env": "Maze9",
+                "observation": "radius",
+                "random_start": True,
+                "step_limit": "terminate",
+                "max_steps": 12,
+            },
+            20,
+            6,
+        ),
+    ],
+    ids=lambda o: "-".join(str(v) for v in o.values()) if isinstance(o, dict) else str(o),
+)
+def test_the_array_path_plays_the_cores_episodes(
+    env_options: dict, episodes: int, parallel: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(evaluate, "MAX_PARALLEL", parallel)
+    # a recorder keeps run_episodes on the cores (the path the array path must equal)
+    on_cores = run_episodes(
+        order_sensitive, env_options, episodes, False, 5, record=lambda *_: None
+    )
+    calls = []
+    real = evaluate._play_arrays
+    monkeypatch.setattr(evaluate, "_play_arrays", lambda *a: calls.append(1) or real(*a))
+    as_arrays = run_episodes(order_sensitive, env_options, episodes, False, 5)
+    assert calls, "one agent and a deterministic observation take the array path"
+    for field in ("returns", "success", "holes", "collisions", "lengths"):
+        mine, ref = getattr(as_arrays, field), getattr(on_cores, field)
+        assert mine.dtype == ref.dtype and np.array_equal(mine, ref), field
+    ends = on_cores.success | on_cores.holes  # episodes of many lengths, some ended on a cell
+    assert len(set(on_cores.lengths.tolist())) > 1 and ends.any()
+
+
+def test_the_array_path_is_not_taken_where_it_cannot_play(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(evaluate, "_play_arrays", lambda *a: pytest.fail("array path taken"))
+    run_episodes(hashed, {"env": "HoleyGrid", "observation": "rad"}, 3, True)
+    run_episodes(hashed, {"env": "HoleyGrid_2a", "observation": "radius"}, 3, True)
+    run_episodes(
+        hashed, {"env": "HoleyGrid", "observation": "radius"}, 3, True, record=lambda *_: None
+    )

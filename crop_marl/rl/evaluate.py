@@ -14,7 +14,11 @@ Episodes are played on :class:`~crop_marl.gridworld.core.GridCore` copies, the s
 observation logic the Parallel env wraps, without its per-step dicts and infos: the same episodes as
 through ``GridParallelEnv``'s API (its generator seeded the same way and drawn from in the same
 order;
-tests/test_evaluate.py checks them against a plain loop over that API), about twice as fast.
+tests/test_evaluate.py checks them against a plain loop over that API), about twice as fast. With
+one agent and a deterministic observation (every CROP but RAD) and no recorder, the cores are only
+reset: the episodes step as :class:`~crop_marl.rl.canvas.Canvases`, all of them in a few numpy
+operations a step, with the same policy batches in the same order, so the same draws and outcomes
+(tests/test_evaluate.py); on 100 maze episodes that is most of an evaluation's time.
 """
 
 from __future__ import annotations
@@ -30,6 +34,8 @@ from numpy.typing import NDArray
 
 from ..gridworld.core import GridCore
 from ..gridworld.engine import BLOCKED_BY_AGENT, FELL_IN_HOLE, REACHED_GOAL, GridWorld
+from ..gridworld.grid import GOAL, HOLE
+from .canvas import REWARD_ON, Canvases, arrays_fit
 
 Policy = Callable[[NDArray[Any], bool], NDArray[np.int64]]
 """(batch of observations, deterministic) → (batch,) actions. A policy with an ``n_agents``
@@ -248,6 +254,8 @@ def _play(
     n_agents = cores[0].n_agents
     check_agent_count(policy, n_agents, f"env {env_options.get('env')!r}")
     per_agent = policy_agents(policy) is not None
+    if record is None and arrays_fit(cores[0]):
+        return _play_arrays(policy, per_agent, cores, episodes, deterministic, seed, options)
     returns = np.zeros((episodes, n_agents))
     success = np.zeros((episodes, n_agents), dtype=bool)
     holes = np.zeros((episodes, n_agents), dtype=bool)
@@ -302,4 +310,59 @@ def _play(
                     record(next_episode, core.world)
                 next_episode += 1
         running = going_on + started
+    return EvalResult(returns, success, holes, collisions, lengths)
+
+
+def _play_arrays(
+    policy: Policy,
+    per_agent: bool,
+    cores: list[GridCore],
+    episodes: int,
+    deterministic: bool,
+    seed: int,
+    options: list[dict[str, Any]] | None,
+) -> EvalResult:
+    """:func:`_play` for one agent and a deterministic observation, its episodes stepped as
+    :class:`Canvases`: each core only resets (and so draws its layout and start as there), and
+    the policy sees the same batches in the same order (episodes going on, then those begun)."""
+    returns = np.zeros((episodes, 1))
+    success = np.zeros((episodes, 1), dtype=bool)
+    holes = np.zeros((episodes, 1), dtype=bool)
+    lengths = np.zeros(episodes, dtype=np.int64)
+    first = [_start(core, e, seed, options).obs[0] for e, core in enumerate(cores)]
+    grid = Canvases(cores)
+    slot_episode = np.arange(len(cores))  # the episode each slot (core) plays
+    slot_return = np.zeros(len(cores))
+    order = np.arange(len(cores))  # the slots still playing, in the policy batch's order
+    obs = np.stack(first)
+    next_episode = len(cores)
+    while len(order):
+        if per_agent:
+            agents = np.zeros(len(order), dtype=np.int64)
+            actions = policy(obs, deterministic, agents)  # type: ignore[call-arg]
+        else:
+            actions = policy(obs, deterministic)
+        cells, terminated, truncated = grid.move(np.asarray(actions, dtype=np.int64), order)
+        slot_return[order] += REWARD_ON[cells]
+        ended = terminated | truncated
+        for k, cell in zip(order[ended].tolist(), cells[ended].tolist(), strict=True):
+            e = slot_episode[k]
+            returns[e, 0], lengths[e] = slot_return[k], grid.t[k]
+            success[e, 0], holes[e, 0] = cell == GOAL, cell == HOLE
+        going = order[~ended]
+        started, begun = [], []
+        for k in order[ended].tolist():
+            if next_episode == episodes:
+                break
+            core = cores[k]
+            begun.append(_start(core, next_episode, seed, options).obs[0])
+            grid.place(k, core.layout, core.world.positions[0])
+            grid.max_steps[k] = core.world.max_steps
+            slot_episode[k], slot_return[k] = next_episode, 0.0
+            started.append(k)
+            next_episode += 1
+        order = np.concatenate([going, np.array(started, dtype=going.dtype)])
+        parts = [grid.observe(going)] + ([np.stack(begun)] if begun else [])
+        obs = np.concatenate(parts) if len(order) else obs[:0]
+    collisions = np.zeros(episodes, dtype=np.int64)  # one agent: never blocked by another
     return EvalResult(returns, success, holes, collisions, lengths)

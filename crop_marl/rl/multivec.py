@@ -11,15 +11,15 @@ Same seeds and actions give the same observations, rewards, dones and infos as s
 own vec env (tests/test_multivec.py), with each copy's own generator drawing what it draws there.
 How a step is computed depends on the env:
 
-- **arrays** (one agent, a deterministic observation): the copies' state is arrays over copies —
-  cells on one Wall-padded canvas per copy, positions, step counts — and one step is a few numpy
-  operations for all copies: the move, the cell it lands on, rewards and ends, and the
-  observation by fancy indexing (Radius and Action: a window of offsets around each position;
-  Full: the grid with the agent drawn in; other types, e.g. Object, through a per-run memo of
-  (layout, cell) → observation). A reset draws the layout and starts from the copy's generator
-  through :meth:`~crop_marl.gridworld.core.GridCore.draw_start`, and a fixed start draws nothing;
-  a critic input of its own (``critic = "state"`` or ``"full"``, on grids of one shape) is read
-  off the same canvas: the static cells, and the agent's cell while it is on the grid;
+- **arrays** (one agent, a deterministic observation): the copies' state is
+  :class:`~crop_marl.rl.canvas.Canvases` — cells on one Wall-padded canvas per copy, positions,
+  step counts — and one step is a few numpy operations for all copies: the move, the cell it
+  lands on, rewards and ends, and the observation by fancy indexing (other types than Radius,
+  Action and Full through a per-run memo of (layout, cell) → observation). A reset draws the
+  layout and starts from the copy's generator through
+  :meth:`~crop_marl.gridworld.core.GridCore.draw_start`, and a fixed start draws nothing; a
+  critic input of its own (``critic = "state"`` or ``"full"``, on grids of one shape) is read off
+  the same canvas: the static cells, and the agent's cell while it is on the grid;
 - **per copy** (several agents or a stochastic observation such as RAD): each run's vec env is
   stepped as before.
 
@@ -36,29 +36,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..gridworld.crop import Action, Full, Radius
-from ..gridworld.grid import (
-    AGENT,
-    GOAL,
-    GOAL_REWARD,
-    HOLE,
-    HOLE_REWARD,
-    MAX_CODE,
-    MOVES,
-    STEP_REWARD,
-    WALL,
-)
-from ..gridworld.observation_type import ObservationType
+from ..gridworld.grid import AGENT, GOAL, HOLE
+from .canvas import ENDS_ON, REWARD_ON, Canvases, arrays_fit
 from .fastvec import NativeVecEnv
-
-_DR = np.array([m[0] for m in MOVES], dtype=np.int64)
-_DC = np.array([m[1] for m in MOVES], dtype=np.int64)
-_REWARD = np.full(MAX_CODE + 1, STEP_REWARD, dtype=np.float32)
-_REWARD[GOAL] += GOAL_REWARD
-_REWARD[HOLE] += HOLE_REWARD
-"""The reward of a step onto a cell, by its code (a Wall: the agent stays, −1)."""
-_ENDS = np.zeros(MAX_CODE + 1, dtype=bool)
-_ENDS[[GOAL, HOLE]] = True
 
 Ended = tuple[list[int], list[dict[str, Any]]]
 """One run's ended slots of a step: their indices and their infos (TeamMonitor's, ``episode``
@@ -70,9 +50,7 @@ def array_path(natives: Sequence[NativeVecEnv]) -> bool:
     observations; a critic input of their own only on grids of one shape) rather than each on
     its own."""
     return all(
-        v.n_agents == 1
-        and not v.envs[0].core.observation.stochastic
-        and (not v.critic_dim or _one_shape(v.envs[0].core))
+        arrays_fit(v.envs[0].core) and (not v.critic_dim or _one_shape(v.envs[0].core))
         for v in natives
     )
 
@@ -141,87 +119,24 @@ class MultiRunVecEnv:
         envs = [env for v in self.natives for env in v.envs]
         self.envs = envs
         self.cores = [env.core for env in envs]
-        C = self.C = len(envs)
-        obs_types = {core.observation for core in self.cores}
-        self.obs_type: ObservationType | None = obs_types.pop() if len(obs_types) == 1 else None
-        shapes = {layout.shape for core in self.cores for layout in core.layouts}
-        rows, cols = max(s[0] for s in shapes), max(s[1] for s in shapes)
-        self.mode, cells, m = _obs_plan(self.obs_type, shapes)
-        self.m = m
-        self.PR, self.PC = rows + 2 * m, cols + 2 * m
-        # the observed cells as flat offsets on the canvas: around the agent's cell (a window)
-        # or from the canvas's origin (Full); where a window holds the agent's own cell
-        self._offsets = np.array([dr * self.PC + dc for dr, dc in cells], dtype=np.int64)
-        self._self_cells = np.array(
-            [i for i, cell in enumerate(cells) if cell == (0, 0) and self.mode == "window"],
-            dtype=np.intp,
-        )
-        self._moves = _DR * self.PC + _DC  # each action's move as a flat offset
-        # every copy's static cells on a Wall canvas of one shape; positions as flat indices in
-        # it (row · PC + col), a copy's canvas starting at _base[k] of the flat array
-        self.canvas = np.zeros((C, self.PR, self.PC), dtype=np.int8)
-        self._flat = self.canvas.reshape(-1)
-        self._base = np.arange(C, dtype=np.int64) * (self.PR * self.PC)
-        self.pos = np.zeros(C, dtype=np.int64)
-        self.t = np.zeros(C, dtype=np.int64)
-        self.max_steps = np.array([core.world.max_steps for core in self.cores], dtype=np.int64)
-        terminate = [core.world.step_limit == "terminate" for core in self.cores]
-        self.terminate_at_limit = np.array(terminate, dtype=bool)
-        self._any_terminate = any(terminate)
+        self.C = len(envs)
+        # every copy on a canvas of one shape; the copies of one run share a memo
+        self.grid = Canvases(self.cores, memo_of=[k // self.slots for k in range(self.C)])
         self.fixed = np.array([core.fixed_start for core in self.cores], dtype=bool)
-        self._layouts: list[Any] = [None] * C
-        self._memos: list[dict[Any, NDArray[Any]]] = [{} for _ in range(self.S)]
-        for k, core in enumerate(self.cores):
-            self._place(k, core.layout, core.world.positions[0])
-            self.t[k] = core.world.t
         # a fixed start's cell, where a reset puts the copy back without drawing
-        self._start = self.pos.copy()
+        self._start = self.grid.pos.copy()
         for k, core in enumerate(self.cores):
             if self.fixed[k]:
-                self._start[k] = self._flat_cell(core.layout.starts[0])
+                self._start[k] = self.grid.flat_cell(core.layout.starts[0])
         if self.critic_dim:  # the layout's cells in the canvas, row-major (one shape)
             rows, cols = self.cores[0].full_space.shape
-            grid = [(r + m) * self.PC + c + m for r in range(rows) for c in range(cols)]
+            m, PC = self.grid.m, self.grid.PC
+            grid = [(r + m) * PC + c + m for r in range(rows) for c in range(cols)]
             self._grid_cells = np.array(grid, dtype=np.int64)
             self._grid_cols = cols
         self.returns = np.concatenate([mon.episode_returns for mon in self.monitors])
         self.lengths = np.concatenate([mon.episode_lengths for mon in self.monitors])
         self._t_start = [mon.t_start for mon in self.monitors]
-
-    def _flat_cell(self, cell: Any) -> int:
-        """A layout's (row, col) as a flat index of the padded canvas."""
-        return (int(cell[0]) + self.m) * self.PC + int(cell[1]) + self.m
-
-    def _place(self, k: int, layout: Any, start: Any) -> None:
-        """Copy ``k`` on ``layout`` at cell ``start`` (layout coordinates), at step 0."""
-        if layout is not self._layouts[k]:
-            rows, cols = layout.shape
-            m = self.m
-            self.canvas[k] = 0
-            self.canvas[k, m : m + rows, m : m + cols] = layout.grid
-            self._layouts[k] = layout
-        self.pos[k] = self._flat_cell(start)
-        self.t[k] = 0
-
-    def _observe(self, copies: NDArray[np.intp] | None = None) -> NDArray[Any]:
-        """(len(copies), *obs_shape) the copies' observations of their current state (None:
-        every copy)."""
-        base, pos = self._base, self.pos
-        if copies is not None:
-            base, pos = base[copies], pos[copies]
-        n = len(pos)
-        if self.mode == "window":
-            out = self._flat[(base + pos)[:, None] + self._offsets]
-            out[:, self._self_cells] = AGENT
-            return out.reshape(n, *self.obs_shape)
-        if self.mode == "full":
-            out = self._flat[base[:, None] + self._offsets]
-            out[np.arange(n), pos] = AGENT  # no margin: the flat cell is the grid's
-            return out.reshape(n, *self.obs_shape)
-        out = np.empty((n, *self.obs_shape), dtype=self.dtype)
-        for i, k in enumerate(range(self.C) if copies is None else copies.tolist()):
-            out[i] = self._memo_observe(k)
-        return out
 
     def _observe_critic(
         self, copies: NDArray[np.intp] | None = None, alive: NDArray[np.bool_] | None = None
@@ -230,13 +145,14 @@ class MultiRunVecEnv:
         ``NativeVecEnv`` gives them: ``"state"``, the static cells, a plane that is 1 on the agent's
         cell while it is ``alive`` (None: every copy's agent is) and the agent's one-hot index;
         ``"full"``, the grid with the agent drawn in, all 0 once it has left."""
-        base, pos = self._base, self.pos
+        g = self.grid
+        base, pos = g.base, g.pos
         if copies is not None:
             base, pos = base[copies], pos[copies]
         n, rc = len(pos), len(self._grid_cells)
-        grid = self._flat[base[:, None] + self._grid_cells]  # (n, rows·cols) static codes
-        r, c = np.divmod(pos, self.PC)
-        cell = (r - self.m) * self._grid_cols + (c - self.m)  # the agent's cell in the grid
+        grid = g.flat[base[:, None] + self._grid_cells]  # (n, rows·cols) static codes
+        r, c = np.divmod(pos, g.PC)
+        cell = (r - g.m) * self._grid_cols + (c - g.m)  # the agent's cell in the grid
         on = np.arange(n) if alive is None else np.flatnonzero(alive)
         if self.critic == "full":
             grid[on, cell[on]] = AGENT
@@ -248,22 +164,6 @@ class MultiRunVecEnv:
         out[on, rc + cell[on]] = 1
         out[:, -1] = 1  # agent 0's one-hot index
         return out
-
-    def _memo_observe(self, k: int) -> NDArray[Any]:
-        """Copy ``k``'s observation through its run's (layout, cell) memo."""
-        core, layout = self.cores[k], self._layouts[k]
-        r, c = divmod(int(self.pos[k]), self.PC)
-        pos = (r - self.m, c - self.m)
-        memo = self._memos[k // self.slots]
-        key = (id(layout.grid), pos)
-        obs = memo.get(key) if core.spec.fresh is None else None
-        if obs is None:
-            canvas = layout.grid.copy()
-            canvas[pos] = AGENT
-            obs = np.array(core.observation.observe(canvas, pos, None))
-            if core.spec.fresh is None:  # a fresh maze is never seen again
-                memo[key] = obs
-        return obs
 
     # -- stepping -----------------------------------------------------------------------------
 
@@ -293,20 +193,12 @@ class MultiRunVecEnv:
                 self.critic_obs = self._natives_critic()
             return stepped
         # the engine's one-agent step (GridWorld._step_one) for every copy at once
-        target = self.pos + self._moves[actions.reshape(-1)]
-        cell = self._flat[self._base + target]
-        self.pos = np.where(cell != WALL, target, self.pos)
-        self.t += 1
-        rewards = _REWARD[cell]
-        terminated = _ENDS[cell]
-        truncated = (self.t >= self.max_steps) & ~terminated
-        if self._any_terminate:  # step_limit="terminate": the limit ends as a termination
-            limit = truncated & self.terminate_at_limit
-            terminated, truncated = terminated | limit, truncated & ~limit
+        cell, terminated, truncated = self.grid.move(actions.reshape(-1))
+        rewards = REWARD_ON[cell]
         dones = terminated | truncated
-        obs = self._observe()
+        obs = self.grid.observe()
         # an agent leaves the grid on a Goal or a Hole (not at the step limit)
-        critic = self._observe_critic(alive=~_ENDS[cell]) if self.critic_dim else None
+        critic = self._observe_critic(alive=~ENDS_ON[cell]) if self.critic_dim else None
         self.returns += rewards
         self.lengths += 1
         ended = np.flatnonzero(dones)
@@ -314,7 +206,7 @@ class MultiRunVecEnv:
         ended_infos: list[dict[str, Any]] = []
         if len(ended):
             ended_infos = self._end(ended, cell[ended], truncated[ended], obs[ended])
-            obs[ended] = self._observe(ended)
+            obs[ended] = self.grid.observe(ended)
             if critic is not None:
                 for info, last in zip(ended_infos, critic[ended], strict=True):
                     info["terminal_critic_observation"] = last
@@ -345,8 +237,9 @@ class MultiRunVecEnv:
         """The copies ``ended`` ended their episodes on ``cells``: their infos (as NativeVecEnv
         and TeamMonitor give them), then each copy's reset, drawn from its generator."""
         fixed = self.fixed[ended]
-        self.pos[ended] = np.where(fixed, self._start[ended], self.pos[ended])
-        self.t[ended] = 0
+        grid = self.grid
+        grid.pos[ended] = np.where(fixed, self._start[ended], grid.pos[ended])
+        grid.t[ended] = 0
         now = time.time()
         infos = []
         rows = zip(
@@ -368,7 +261,7 @@ class MultiRunVecEnv:
             core = self.cores[k]
             if not is_fixed:
                 layout, starts = core.draw_start(self.envs[k]._np_random)
-                self._place(k, layout, starts[0])
+                grid.place(k, layout, starts[0])
                 info.update(core.reset_info())
             s = k // self.slots
             info["episode"] = {"r": ret, "l": length, "t": round(now - self._t_start[s], 6)}
@@ -413,15 +306,10 @@ class MultiRunVecEnv:
         copies = np.array([s * n + j for s in runs for j in range(n)], dtype=np.intp)
         self.envs = [self.envs[k] for k in copies]
         self.cores = [self.cores[k] for k in copies]
-        self._layouts = [self._layouts[k] for k in copies]
-        self._memos = [self._memos[s] for s in runs]
         self._t_start = [self._t_start[s] for s in runs]
-        self.canvas = np.ascontiguousarray(self.canvas[copies])
-        self._flat = self.canvas.reshape(-1)
+        self.grid.keep(copies)
         self.C = len(copies)
-        self._base = np.arange(self.C, dtype=np.int64) * (self.PR * self.PC)
-        for name in ("pos", "t", "max_steps", "terminate_at_limit", "fixed", "_start"):
-            setattr(self, name, getattr(self, name)[copies])
+        self.fixed, self._start = self.fixed[copies], self._start[copies]
         self.returns, self.lengths = self.returns[copies], self.lengths[copies]
         assert old_S >= self.S
 
@@ -429,23 +317,3 @@ class MultiRunVecEnv:
 def _running_info() -> dict[str, Any]:
     """The info of a one-agent slot whose episode goes on (as the env gives it)."""
     return {"is_success": False, "fell_in_hole": False, "TimeLimit.truncated": False}
-
-
-def _obs_plan(
-    obs_type: ObservationType | None, shapes: set[tuple[int, int]]
-) -> tuple[str, list[tuple[int, int]], int]:
-    """How the array path observes: ``("window", cells, margin)`` for Radius and Action, the
-    (row, col) deltas of the cells read around the agent and the Wall margin they need;
-    ``("full", cells, 0)`` for Full on one grid shape, every cell from the origin; else
-    ``("memo", [], 0)``."""
-    if isinstance(obs_type, Radius):
-        pr, pc = obs_type.rho
-        cells = [(dr, dc) for dr in range(-pr, pr + 1) for dc in range(-pc, pc + 1)]
-        return "window", cells, max(pr, pc)
-    if isinstance(obs_type, Action):
-        cells = list(obs_type.moves)
-        return "window", cells, max(max(abs(dr), abs(dc)) for dr, dc in cells)
-    if isinstance(obs_type, Full) and len(shapes) == 1:
-        ((rows, cols),) = shapes
-        return "full", [(r, c) for r in range(rows) for c in range(cols)], 0
-    return "memo", [], 0

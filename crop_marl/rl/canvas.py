@@ -1,0 +1,233 @@
+"""One-agent grid copies as arrays: the state, step rule and observations of many episodes at once.
+
+:class:`Canvases` holds C copies of one-agent grids with a deterministic observation (the
+batched trainer's rollouts, :mod:`crop_marl.rl.multivec`, and greedy or sampled evaluation,
+:mod:`crop_marl.rl.evaluate`): each copy's static cells on a Wall-padded canvas of one shape, its
+agent's position as a flat index into it, and its step count. One step of every copy is a few
+numpy operations (the engine's one-agent rule, ``GridWorld._step_one``): the move, the cell it
+lands on, the reward and whether the episode ends. Observations are read by fancy indexing —
+Radius and Action: a window of offsets around each position; Full: the grid with the agent drawn
+in — or, for other types (e.g. Object), through a (layout, cell) → observation memo.
+
+Resets are the caller's: it draws the layout and start as the copy's own env would (its
+generator, :meth:`~crop_marl.gridworld.core.GridCore.draw_start` or ``reset``) and places them
+with :meth:`Canvases.place`. Same layouts, starts and actions give what each copy's
+``GridCore`` gives (tests/test_multivec.py, tests/test_evaluate.py).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..gridworld.core import GridCore
+from ..gridworld.crop import Action, Full, Radius
+from ..gridworld.grid import (
+    AGENT,
+    GOAL,
+    GOAL_REWARD,
+    HOLE,
+    HOLE_REWARD,
+    MAX_CODE,
+    MOVES,
+    STEP_REWARD,
+    WALL,
+)
+from ..gridworld.observation_type import ObservationType
+
+_DR = np.array([m[0] for m in MOVES], dtype=np.int64)
+_DC = np.array([m[1] for m in MOVES], dtype=np.int64)
+REWARD_ON = np.full(MAX_CODE + 1, STEP_REWARD, dtype=np.float32)
+REWARD_ON[GOAL] += GOAL_REWARD
+REWARD_ON[HOLE] += HOLE_REWARD
+"""The reward of a step onto a cell, by its code (a Wall: the agent stays, −1)."""
+ENDS_ON = np.zeros(MAX_CODE + 1, dtype=bool)
+ENDS_ON[[GOAL, HOLE]] = True
+"""Whether a step onto a cell, by its code, ends the agent's episode (a Goal or a Hole)."""
+
+
+def arrays_fit(core: GridCore) -> bool:
+    """Whether copies of ``core`` can be stepped as :class:`Canvases` (one agent, a
+    deterministic observation)."""
+    return core.n_agents == 1 and not core.observation.stochastic
+
+
+class Canvases:
+    """C one-agent grid copies stepped and observed as arrays (see the module docstring).
+
+    Args:
+        cores: the copies' cores, one agent each; their current layout and agent position are
+            taken as the copies' state (at their current step).
+        memo_of: for each copy, which observation memo it shares (copies of one env may share
+            one; default: one memo for all).
+
+    Attributes:
+        canvas: (C, PR, PC) int8 each copy's static cells, Wall around them (margin ``m``).
+        flat: the canvases as one flat array; base: (C,) int64 where each copy's starts in it.
+        pos: (C,) int64 each agent's cell as a flat index of its canvas (row · PC + col).
+        t: (C,) int64 steps taken in each copy's episode.
+        max_steps: (C,) each copy's step limit; terminate_at_limit: (C,) whether reaching it is a
+            termination (``step_limit="terminate"``) rather than a truncation.
+        obs_shape, dtype: one copy's observation shape and dtype.
+    """
+
+    def __init__(self, cores: Sequence[GridCore], memo_of: Sequence[int] | None = None):
+        if not cores or not all(arrays_fit(core) for core in cores):
+            raise ValueError(
+                "Canvases need at least one core, each of one agent with a "
+                "deterministic observation"
+            )
+        self.cores = list(cores)
+        C = self.C = len(self.cores)
+        obs_types = {core.observation for core in self.cores}
+        self.obs_type: ObservationType | None = obs_types.pop() if len(obs_types) == 1 else None
+        shapes = {layout.shape for core in self.cores for layout in core.layouts}
+        rows, cols = max(s[0] for s in shapes), max(s[1] for s in shapes)
+        self.mode, cells, m = _obs_plan(self.obs_type, shapes)
+        self.m = m
+        self.PR, self.PC = rows + 2 * m, cols + 2 * m
+        space = self.cores[0].observation_space
+        self.obs_shape, self.dtype = tuple(space.shape), space.dtype
+        # the observed cells as flat offsets on the canvas: around the agent's cell (a window)
+        # or from the canvas's origin (Full); where a window holds the agent's own cell
+        self._offsets = np.array([dr * self.PC + dc for dr, dc in cells], dtype=np.int64)
+        self._self_cells = np.array(
+            [i for i, cell in enumerate(cells) if cell == (0, 0) and self.mode == "window"],
+            dtype=np.intp,
+        )
+        self._moves = _DR * self.PC + _DC  # each action's move as a flat offset
+        self.canvas = np.zeros((C, self.PR, self.PC), dtype=np.int8)
+        self.flat = self.canvas.reshape(-1)
+        self.base = np.arange(C, dtype=np.int64) * (self.PR * self.PC)
+        self.pos = np.zeros(C, dtype=np.int64)
+        self.t = np.zeros(C, dtype=np.int64)
+        self.max_steps = np.array([core.world.max_steps for core in self.cores], dtype=np.int64)
+        terminate = [core.world.step_limit == "terminate" for core in self.cores]
+        self.terminate_at_limit = np.array(terminate, dtype=bool)
+        self._any_terminate = any(terminate)
+        self._layouts: list[Any] = [None] * C
+        self._memo_of = list(memo_of) if memo_of is not None else [0] * C
+        self._memos: list[dict[Any, NDArray[Any]]] = [{} for _ in range(max(self._memo_of) + 1)]
+        for k, core in enumerate(self.cores):
+            self.place(k, core.layout, core.world.positions[0])
+            self.t[k] = core.world.t
+
+    def flat_cell(self, cell: Any) -> int:
+        """A layout's (row, col) as a flat index of the padded canvas."""
+        return (int(cell[0]) + self.m) * self.PC + int(cell[1]) + self.m
+
+    def place(self, k: int, layout: Any, start: Any) -> None:
+        """Copy ``k`` on ``layout`` at cell ``start`` (layout coordinates), at step 0."""
+        if layout is not self._layouts[k]:
+            rows, cols = layout.shape
+            m = self.m
+            self.canvas[k] = 0
+            self.canvas[k, m : m + rows, m : m + cols] = layout.grid
+            self._layouts[k] = layout
+        self.pos[k] = self.flat_cell(start)
+        self.t[k] = 0
+
+    def move(
+        self, actions: NDArray[Any], copies: NDArray[np.intp] | None = None
+    ) -> tuple[NDArray[np.int8], NDArray[np.bool_], NDArray[np.bool_]]:
+        """One step of the copies ``copies`` (None: every copy) with (len(copies),) ``actions``.
+
+        Returns:
+            (cells, terminated, truncated): (len(copies),) the code of the cell each move led
+            onto (a Wall: the agent stayed), and whether the step ended the episode by a
+            termination (Goal, Hole, or the limit under ``step_limit="terminate"``) or a
+            truncation (the limit). Rewards are ``REWARD_ON[cells]``.
+        """
+        base, pos = self.base, self.pos
+        if copies is not None:
+            base, pos = base[copies], pos[copies]
+        target = pos + self._moves[actions]
+        cells = self.flat[base + target]
+        new = np.where(cells != WALL, target, pos)
+        if copies is None:
+            self.pos = new
+            self.t += 1
+            t, max_steps, at_limit = self.t, self.max_steps, self.terminate_at_limit
+        else:
+            self.pos[copies] = new
+            self.t[copies] += 1
+            t, max_steps = self.t[copies], self.max_steps[copies]
+            at_limit = self.terminate_at_limit[copies]
+        terminated = ENDS_ON[cells]
+        truncated = (t >= max_steps) & ~terminated
+        if self._any_terminate:  # step_limit="terminate": the limit ends as a termination
+            limit = truncated & at_limit
+            terminated, truncated = terminated | limit, truncated & ~limit
+        return cells, terminated, truncated
+
+    def observe(self, copies: NDArray[np.intp] | None = None) -> NDArray[Any]:
+        """(len(copies), *obs_shape) the copies' observations of their current state (None:
+        every copy)."""
+        base, pos = self.base, self.pos
+        if copies is not None:
+            base, pos = base[copies], pos[copies]
+        n = len(pos)
+        if self.mode == "window":
+            out = self.flat[(base + pos)[:, None] + self._offsets]
+            out[:, self._self_cells] = AGENT
+            return out.reshape(n, *self.obs_shape)
+        if self.mode == "full":
+            out = self.flat[base[:, None] + self._offsets]
+            out[np.arange(n), pos] = AGENT  # no margin: the flat cell is the grid's
+            return out.reshape(n, *self.obs_shape)
+        out = np.empty((n, *self.obs_shape), dtype=self.dtype)
+        for i, k in enumerate(range(self.C) if copies is None else copies.tolist()):
+            out[i] = self._memo_observe(k)
+        return out
+
+    def _memo_observe(self, k: int) -> NDArray[Any]:
+        """Copy ``k``'s observation through its (layout, cell) memo."""
+        core, layout = self.cores[k], self._layouts[k]
+        r, c = divmod(int(self.pos[k]), self.PC)
+        pos = (r - self.m, c - self.m)
+        memo = self._memos[self._memo_of[k]]
+        key = (id(layout.grid), pos)
+        obs = memo.get(key) if core.spec.fresh is None else None
+        if obs is None:
+            canvas = layout.grid.copy()
+            canvas[pos] = AGENT
+            obs = np.array(core.observation.observe(canvas, pos, None))
+            if core.spec.fresh is None:  # a fresh maze is never seen again
+                memo[key] = obs
+        return obs
+
+    def keep(self, copies: NDArray[np.intp]) -> None:
+        """Go on with the copies ``copies`` alone, in that order."""
+        idx = copies.tolist()
+        self.cores = [self.cores[k] for k in idx]
+        self._layouts = [self._layouts[k] for k in idx]
+        self._memo_of = [self._memo_of[k] for k in idx]
+        self.canvas = np.ascontiguousarray(self.canvas[copies])
+        self.flat = self.canvas.reshape(-1)
+        self.C = len(idx)
+        self.base = np.arange(self.C, dtype=np.int64) * (self.PR * self.PC)
+        for name in ("pos", "t", "max_steps", "terminate_at_limit"):
+            setattr(self, name, getattr(self, name)[copies])
+
+
+def _obs_plan(
+    obs_type: ObservationType | None, shapes: set[tuple[int, int]]
+) -> tuple[str, list[tuple[int, int]], int]:
+    """How the arrays observe: ``("window", cells, margin)`` for Radius and Action, the
+    (row, col) deltas of the cells read around the agent and the Wall margin they need;
+    ``("full", cells, 0)`` for Full on one grid shape, every cell from the origin; else
+    ``("memo", [], 0)``."""
+    if isinstance(obs_type, Radius):
+        pr, pc = obs_type.rho
+        cells = [(dr, dc) for dr in range(-pr, pr + 1) for dc in range(-pc, pc + 1)]
+        return "window", cells, max(pr, pc)
+    if isinstance(obs_type, Action):
+        cells = list(obs_type.moves)
+        return "window", cells, max(max(abs(dr), abs(dc)) for dr, dc in cells)
+    if isinstance(obs_type, Full) and len(shapes) == 1:
+        ((rows, cols),) = shapes
+        return "full", [(r, c) for r in range(rows) for c in range(cols)], 0
+    return "memo", [], 0
