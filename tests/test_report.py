@@ -24,10 +24,11 @@ from crop_marl.experiments.reference import (
     authors_curves,
     compare_final,
     curve_gap,
+    published_curves,
 )
 from crop_marl.experiments.report import build_report
 from crop_marl.experiments.report_runs import observation_parts, target_threshold
-from crop_marl.experiments.report_tables import methods_section, software_line
+from crop_marl.experiments.report_tables import authors_table, methods_section, software_line
 from crop_marl.experiments.results import (
     RunData,
     clopper_pearson,
@@ -415,6 +416,48 @@ def test_compare_final_says_whether_the_authors_value_is_inside_our_interval():
     values = {"full-ppo": [37.0, 39.0]}
     assert len(compare_final("Mazes7", "validation", values, budget=200_000)) == 1
     assert compare_final("Mazes7", "validation", values, budget=150_000) == []
+
+
+@pytest.mark.parametrize(
+    ("config", "compared"),
+    [
+        ({}, True),  # a run older than config.json's fields
+        ({"random_start": False, "n_agents": None, "max_steps": None}, True),
+        ({"random_start": False, "n_agents": 1, "max_steps": None}, True),
+        ({"random_start": True, "n_agents": None, "max_steps": None}, False),
+        ({"random_start": False, "n_agents": 2, "max_steps": None}, False),
+        ({"random_start": False, "n_agents": None, "max_steps": 30}, False),
+    ],
+)
+def test_the_authors_curves_stand_only_beside_runs_trained_as_theirs(config, compared):
+    """Their HoleyGrid curves are of runs from the layout's fixed start, alone, with its step
+    limit: a sweep that trains HoleyGrid from random starts (the multi-agent sweep's start shift)
+    gets neither their grey curves nor a comparison with them."""
+    steps, values = np.array([0.0, 8192.0]), np.array([-100.0, 42.0])
+    runs = {
+        m: [
+            RunData(
+                "HoleyGrid",
+                m,
+                seed,
+                "HoleyGrid",
+                {"steps": steps, "validation/return": values},
+                stop=40,
+                config=dict(config),
+            )
+            for seed in range(2)
+        ]
+        for m in ("full-ppo", "radius-ppo")
+    }
+    all_runs = [r for rs in runs.values() for r in rs]
+    assert bool(published_curves(all_runs, "validation")) is compared
+    rows, found = authors_table("HoleyGrid", runs)
+    assert (len(found) == 2) is compared and bool(rows) is compared
+    if not compared:  # one such run is enough: the experiment is not the authors'
+        mixed = all_runs[:1] + [
+            RunData("HoleyGrid", "full-ppo", 9, "HoleyGrid", {"steps": steps}, config={})
+        ]
+        assert published_curves(mixed, "validation") == {}
 
 
 def test_curve_gap_compares_our_held_mean_with_their_read_points():

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from .results import mean_ci
+from .results import RunData, mean_ci
 
 CURVES_DIR = Path(__file__).parent / "authors_curves"
 
@@ -79,6 +79,30 @@ def authors_curves(env: str, panel: str) -> dict[str, Curve]:
     return dict(_load(name)) if name else {}
 
 
+PAPER_TRAINING: dict[str, tuple[object, ...]] = {
+    "random_start": (False,),
+    "n_agents": (None, 1),
+    "max_steps": (None,),
+}
+"""How the authors trained the runs behind their curves, as RunConfig fields and the values that
+match it: from the layout's fixed start, with its own agent count and step limit."""
+
+
+def trained_as_published(run: RunData) -> bool:
+    """Whether ``run`` trained on its env as the authors' curves did (:data:`PAPER_TRAINING`); a
+    run that recorded no config (older than config.json's fields) counts as such."""
+    return all(run.config.get(k, ok[0]) in ok for k, ok in PAPER_TRAINING.items())
+
+
+def published_curves(runs: list[RunData], panel: str) -> dict[str, Curve]:
+    """The authors' curves of ``panel`` that ``runs`` (one experiment's) can be set beside: none
+    unless every run trained on the same env as theirs did. A curve of HoleyGrid is not one of
+    HoleyGrid trained from random starts or with a second agent."""
+    if not runs or not all(trained_as_published(r) for r in runs):
+        return {}
+    return authors_curves(runs[0].env, panel)
+
+
 def panels_with_curves() -> list[tuple[str, str]]:
     return list(PANEL_FILES)
 
@@ -124,18 +148,24 @@ be ours to compare with: one evaluation interval."""
 
 
 def compare_final(
-    env: str, panel: str, finals: dict[str, list[float]], budget: int | None = None
+    env: str,
+    panel: str,
+    finals: dict[str, list[float]],
+    budget: int | None = None,
+    curves: dict[str, Curve] | None = None,
 ) -> list[Comparison]:
     """One :class:`Comparison` per method that both the authors and ``finals`` have.
 
     Args:
+        curves: the authors' curves to compare with (default: every curve of ``env`` and
+            ``panel``; a report passes :func:`published_curves` of its runs).
         finals: method → our seeds' final values on the panel.
         budget: our runs' fixed step budget; a curve of the authors' that ends elsewhere (their
             Mazes7 at 200k, ours at 150k) is not compared. None: runs that stop early, compared
             with where the authors' stopped.
     """
     out = []
-    for method, curve in authors_curves(env, panel).items():
+    for method, curve in (authors_curves(env, panel) if curves is None else curves).items():
         values = [v for v in finals.get(method, []) if not math.isnan(v)]
         if not values:
             continue

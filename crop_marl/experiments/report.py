@@ -35,7 +35,7 @@ from .. import __version__
 from ..rl.checks import path_labels
 from ..rl.rundir import RunDir
 from .claims import check_all
-from .reference import Comparison, authors_curves
+from .reference import Comparison, published_curves
 from .report_figures import (
     UNREADABLE_MODEL,
     experiment_heatmaps,
@@ -213,7 +213,7 @@ def build_report(
             "",
             f"*Figure: {experiment} learning curves. "
             + CURVE_CAPTION.format(last=last)
-            + (AUTHORS_CAPTION if authors_curves(exp_runs[0].env, VALIDATION) else "")
+            + (AUTHORS_CAPTION if published_curves(exp_runs, VALIDATION) else "")
             + "*",
             "",
             "Final returns: mean ± 95% t-interval over seeds. Steps to the threshold: median over "

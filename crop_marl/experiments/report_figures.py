@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 
 # The CLI imports this module for every command and the rl layer imports torch, so
 # imports from crop_marl.rl stay inside the functions that train or load a model.
-from .reference import authors_curves
+from .reference import published_curves
 from .report_runs import eval_labels, label, method_colours, order_methods, target_threshold
 from .results import (
     VALIDATION,
@@ -84,7 +84,7 @@ def plot_curves(experiment: str, methods: dict[str, list[RunData]], path: Path) 
             )
             if len(curves) > 1:
                 ax.fill_between(grid, mean - half, mean + half, color=colours[m], alpha=0.18, lw=0)
-        _draw_authors(ax, authors_curves(env, panel), names, colours, panel == VALIDATION)
+        _draw_authors(ax, published_curves(runs, panel), names, colours, panel == VALIDATION)
         threshold = runs[0].threshold if panel == VALIDATION else target_threshold(runs, panel)
         if math.isfinite(threshold):
             ax.axhline(threshold, color="k", ls=":", lw=1)

@@ -15,7 +15,7 @@ import numpy as np
 # The CLI imports this module for every command and the rl layer imports torch, so
 # imports from crop_marl.rl stay inside the functions that train or load a model.
 from .claims import RESAMPLES, ClaimResult
-from .reference import Comparison, authors_curves, compare_final, curve_gap
+from .reference import Comparison, compare_final, curve_gap, published_curves
 from .report_figures import plotted_curves
 from .report_runs import eval_labels, label, observation_parts, order_methods
 from .results import (
@@ -180,8 +180,8 @@ def authors_table(
     for panel in panels:
         key = ret(panel)
         finals = {m: [r.final(key) for r in rs if r.has(key)] for m, rs in methods.items()}
-        found = compare_final(env, panel, finals, budget)
-        theirs = authors_curves(env, panel)
+        theirs = published_curves(runs, panel)
+        found = compare_final(env, panel, finals, budget, theirs)
         for c in found:
             grid, curves = plotted_curves(methods[c.method], key, last)  # the mean curve drawn
             gap = curve_gap(theirs[c.method], grid, mean_ci(curves)[0]) if len(curves) else math.nan
