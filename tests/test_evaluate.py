@@ -348,6 +348,12 @@ def order_sensitive(batch: np.ndarray, deterministic: bool) -> np.ndarray:
         ({"env": "HoleyGridShift", "observation": "action", "random_start": True}, 30, 7),
         ({"env": "Mazes7", "observation": "radius", "random_start": True}, 100, 128),
         ({"env": "Mazes11", "observation": "full"}, 100, 32),
+        # a fresh maze at every reset: a new layout on the canvas each episode
+        (
+            {"env": "Mazes", "maze_options": {"size": 9, "pool_size": 0}, "observation": "full"},
+            30,
+            8,
+        ),
         (
             {"env": "Maze11", "observation": {"type": "object", "eta": 2}, "random_start": True},
             40,
