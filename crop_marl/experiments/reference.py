@@ -157,12 +157,12 @@ def compare_final(
     """One :class:`Comparison` per method that both the authors and ``finals`` have.
 
     Args:
-        curves: the authors' curves to compare with (default: every curve of ``env`` and
-            ``panel``; a report passes :func:`published_curves` of its runs).
         finals: method → our seeds' final values on the panel.
         budget: our runs' fixed step budget; a curve of the authors' that ends elsewhere (their
             Mazes7 at 200k, ours at 150k) is not compared. None: runs that stop early, compared
             with where the authors' stopped.
+        curves: the authors' curves to compare with (default: every curve of ``env`` and
+            ``panel``; a report passes :func:`published_curves` of its runs).
     """
     out = []
     for method, curve in (authors_curves(env, panel) if curves is None else curves).items():

@@ -65,6 +65,7 @@ class Canvases:
             one; default: one memo for all).
 
     Attributes:
+        cores: the copies' cores, in copy order (C of them).
         canvas: (C, PR, PC) int8 each copy's static cells, Wall around them (margin ``m``).
         flat: the canvases as one flat array; base: (C,) int64 where each copy's starts in it.
         pos: (C,) int64 each agent's cell as a flat index of its canvas (row · PC + col).
@@ -83,10 +84,10 @@ class Canvases:
         self.cores = list(cores)
         C = self.C = len(self.cores)
         obs_types = {core.observation for core in self.cores}
-        self.obs_type: ObservationType | None = obs_types.pop() if len(obs_types) == 1 else None
+        obs_type = obs_types.pop() if len(obs_types) == 1 else None
         shapes = {layout.shape for core in self.cores for layout in core.layouts}
         rows, cols = max(s[0] for s in shapes), max(s[1] for s in shapes)
-        self.mode, cells, m = _obs_plan(self.obs_type, shapes)
+        self.mode, cells, m = _obs_plan(obs_type, shapes)
         self.m = m
         self.PR, self.PC = rows + 2 * m, cols + 2 * m
         space = self.cores[0].observation_space

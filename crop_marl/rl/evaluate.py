@@ -345,22 +345,19 @@ def _play_arrays(
         cells, terminated, truncated = grid.move(np.asarray(actions, dtype=np.int64), order)
         slot_return[order] += REWARD_ON[cells]
         ended = terminated | truncated
+        started, begun = [], []  # the slots that begin their next episode, its first observation
         for k, cell in zip(order[ended].tolist(), cells[ended].tolist(), strict=True):
             e = slot_episode[k]
             returns[e, 0], lengths[e] = slot_return[k], grid.t[k]
             success[e, 0], holes[e, 0] = cell == GOAL, cell == HOLE
+            if next_episode < episodes:
+                core = cores[k]
+                begun.append(_start(core, next_episode, seed, options).obs[0])
+                grid.place(k, core.layout, core.world.positions[0])
+                slot_episode[k], slot_return[k] = next_episode, 0.0
+                started.append(k)
+                next_episode += 1
         going = order[~ended]
-        started, begun = [], []
-        for k in order[ended].tolist():
-            if next_episode == episodes:
-                break
-            core = cores[k]
-            begun.append(_start(core, next_episode, seed, options).obs[0])
-            grid.place(k, core.layout, core.world.positions[0])
-            grid.max_steps[k] = core.world.max_steps
-            slot_episode[k], slot_return[k] = next_episode, 0.0
-            started.append(k)
-            next_episode += 1
         order = np.concatenate([going, np.array(started, dtype=going.dtype)])
         parts = [grid.observe(going)] + ([np.stack(begun)] if begun else [])
         obs = np.concatenate(parts) if len(order) else obs[:0]

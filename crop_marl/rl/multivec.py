@@ -118,18 +118,17 @@ class MultiRunVecEnv:
         """Copy the copies' state (after their reset) into arrays."""
         envs = [env for v in self.natives for env in v.envs]
         self.envs = envs
-        self.cores = [env.core for env in envs]
-        self.C = len(envs)
-        # every copy on a canvas of one shape; the copies of one run share a memo
-        self.grid = Canvases(self.cores, memo_of=[k // self.slots for k in range(self.C)])
-        self.fixed = np.array([core.fixed_start for core in self.cores], dtype=bool)
+        cores = [env.core for env in envs]
+        # every copy on a canvas of one shape (its cores: grid.cores); one run's copies share a memo
+        self.grid = Canvases(cores, memo_of=[k // self.slots for k in range(len(cores))])
+        self.fixed = np.array([core.fixed_start for core in cores], dtype=bool)
         # a fixed start's cell, where a reset puts the copy back without drawing
         self._start = self.grid.pos.copy()
-        for k, core in enumerate(self.cores):
+        for k, core in enumerate(cores):
             if self.fixed[k]:
                 self._start[k] = self.grid.flat_cell(core.layout.starts[0])
         if self.critic_dim:  # the layout's cells in the canvas, row-major (one shape)
-            rows, cols = self.cores[0].full_space.shape
+            rows, cols = cores[0].full_space.shape
             m, PC = self.grid.m, self.grid.PC
             grid = [(r + m) * PC + c + m for r in range(rows) for c in range(cols)]
             self._grid_cells = np.array(grid, dtype=np.int64)
@@ -258,7 +257,7 @@ class MultiRunVecEnv:
                 "TimeLimit.truncated": cut,
                 "terminal_observation": last[i],
             }
-            core = self.cores[k]
+            core = grid.cores[k]
             if not is_fixed:
                 layout, starts = core.draw_start(self.envs[k]._np_random)
                 grid.place(k, layout, starts[0])
@@ -305,10 +304,8 @@ class MultiRunVecEnv:
         n = self.slots
         copies = np.array([s * n + j for s in runs for j in range(n)], dtype=np.intp)
         self.envs = [self.envs[k] for k in copies]
-        self.cores = [self.cores[k] for k in copies]
         self._t_start = [self._t_start[s] for s in runs]
         self.grid.keep(copies)
-        self.C = len(copies)
         self.fixed, self._start = self.fixed[copies], self._start[copies]
         self.returns, self.lengths = self.returns[copies], self.lengths[copies]
         assert old_S >= self.S
