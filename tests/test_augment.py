@@ -186,3 +186,25 @@ def test_no_crop_no_cutout_is_the_identity():
 def test_bad_rad_parameters(kwargs, pattern):
     with pytest.raises(ValueError, match=pattern):
         Rad(**kwargs)
+
+
+@pytest.mark.parametrize("shape", [(7, 7), (11, 11), (7, 11), (3, 3)])
+@pytest.mark.parametrize(
+    ("crop", "cutout"), [(0.84, (0.04, 0.24)), (0.5, (0.0, 0.6)), (1.0, (0, 0))]
+)
+def test_augment_batch_is_each_grids_augmentation(shape, crop, cutout):
+    """augment_batch gives, bit for bit, what one _augment per grid gives from the same
+    generators, and leaves each generator where those calls leave it."""
+    from crop_marl.gridworld.augment import _augment, augment_batch
+
+    plan = Rad(crop=crop, cutout=cutout).plan(shape)
+    grids = np.stack(
+        [np.random.default_rng(k).integers(0, 5, size=shape, dtype=np.int8) for k in range(40)]
+    )
+    mine = [np.random.default_rng(100 + k) for k in range(40)]
+    theirs = [np.random.default_rng(100 + k) for k in range(40)]
+    for _ in range(5):
+        out = augment_batch(grids, mine, plan)
+        expected = np.stack([_augment(g, rng, plan) for g, rng in zip(grids, theirs, strict=True)])
+        assert out.dtype == expected.dtype and np.array_equal(out, expected)
+    assert [r.random() for r in mine] == [r.random() for r in theirs]

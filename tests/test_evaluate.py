@@ -328,6 +328,51 @@ def test_sb3_policy_draws_the_same_actions_as_predict(untrained_ppo) -> None:
         assert sb3_policy(untrained_ppo)(batch, deterministic).tolist() == expected.tolist()
 
 
+@pytest.mark.parametrize(
+    ("algo", "observation", "net_arch"),
+    [
+        ("ppo", "full", None),
+        ("a2c", "radius", None),
+        ("ppo", "object", [32]),
+        ("ppo", "radius", "relu"),
+    ],
+)
+def test_the_lean_actor_draws_what_get_distribution_draws(algo, observation, net_arch) -> None:
+    """sb3_policy's own pass through an MLP actor gives predict's actions bit for bit, greedy and
+    sampled, on peaked and flat action distributions and batches of many sizes; a policy of
+    another architecture (ReLU) acts through get_distribution itself."""
+    from stable_baselines3 import A2C, PPO
+
+    from crop_marl.rl.vec import make_vec_env
+
+    venv = make_vec_env({"env": "Mazes7", "observation": observation}, n_envs=1)
+    kwargs: dict = {}
+    if net_arch == "relu":
+        kwargs["policy_kwargs"] = {"activation_fn": torch.nn.ReLU}
+    elif net_arch is not None:
+        kwargs["policy_kwargs"] = {"net_arch": net_arch}
+    model = (PPO if algo == "ppo" else A2C)("MlpPolicy", venv, seed=1, device="cpu", **kwargs)
+    lean = evaluate._mlp_actor(model.policy)
+    assert (lean is None) == (net_arch == "relu")
+    with (
+        torch.no_grad()
+    ):  # peaked distributions: the draws depend on every bit of the probabilities
+        for p in model.policy.parameters():
+            p.mul_(4.0)
+    env = GridParallelEnv("Mazes7", observation=observation, random_start=True)
+    obs = np.stack([env.reset(seed=s)[0]["agent_0"] for s in range(300)])
+    act = sb3_policy(model)
+    for size in (1, 7, 64, 300):
+        for deterministic in (True, False):
+            torch.manual_seed(size)
+            expected, _ = model.predict(obs[:size], deterministic=deterministic)
+            torch.manual_seed(size)
+            assert act(obs[:size], deterministic).tolist() == expected.tolist(), (
+                size,
+                deterministic,
+            )
+
+
 # --- one agent: the array path plays what the cores play -----------------------------------------
 
 
@@ -348,6 +393,14 @@ def order_sensitive(batch: np.ndarray, deterministic: bool) -> np.ndarray:
         ({"env": "HoleyGridShift", "observation": "action", "random_start": True}, 30, 7),
         ({"env": "Mazes7", "observation": "radius", "random_start": True}, 100, 128),
         ({"env": "Mazes11", "observation": "full"}, 100, 32),
+        # RAD: every augmentation drawn from its episode's generator, as the core's steps draw
+        ({"env": "Mazes7", "observation": "rad"}, 100, 128),
+        ({"env": "HoleyGridShift", "observation": "rad", "random_start": True}, 30, 7),
+        (
+            {"env": "Maze9", "observation": "rad", "random_start": True, "step_limit": "terminate"},
+            20,
+            6,
+        ),
         # a fresh maze at every reset: a new layout on the canvas each episode
         (
             {"env": "Mazes", "maze_options": {"size": 9, "pool_size": 0}, "observation": "full"},
@@ -385,7 +438,7 @@ def test_the_array_path_plays_the_cores_episodes(
     real = evaluate._play_arrays
     monkeypatch.setattr(evaluate, "_play_arrays", lambda *a: calls.append(1) or real(*a))
     as_arrays = run_episodes(order_sensitive, env_options, episodes, False, 5)
-    assert calls, "one agent and a deterministic observation take the array path"
+    assert calls, "one agent and a deterministic observation or RAD take the array path"
     for field in ("returns", "success", "holes", "collisions", "lengths"):
         mine, ref = getattr(as_arrays, field), getattr(on_cores, field)
         assert mine.dtype == ref.dtype and np.array_equal(mine, ref), field
@@ -395,7 +448,6 @@ def test_the_array_path_plays_the_cores_episodes(
 
 def test_the_array_path_is_not_taken_where_it_cannot_play(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(evaluate, "_play_arrays", lambda *a: pytest.fail("array path taken"))
-    run_episodes(hashed, {"env": "HoleyGrid", "observation": "rad"}, 3, True)
     run_episodes(hashed, {"env": "HoleyGrid_2a", "observation": "radius"}, 3, True)
     run_episodes(
         hashed, {"env": "HoleyGrid", "observation": "radius"}, 3, True, record=lambda *_: None

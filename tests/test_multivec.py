@@ -143,17 +143,40 @@ def test_runs_of_different_envs_share_a_batch() -> None:
 
 
 @pytest.mark.parametrize("critic", ["observation", "state"])
+def test_per_copy_path(critic: str) -> None:
+    """Several agents: each run's vec env, stepped as before."""
+    options = {"env": "HoleyGrid_2a", "observation": "radius"}
+    seen = run_batch([options] * 2, steps=200, arrays=False, critic=critic)
+    assert seen["dones"] > 5
+
+
 @pytest.mark.parametrize(
     "options",
     [
-        {"env": "HoleyGrid_2a", "observation": "radius"},
         {"env": "HoleyGrid", "observation": "rad"},
+        {"env": "HoleyGrid", "observation": "rad", "random_start": True},
+        {"env": "Mazes7", "observation": "rad"},
+        {"env": "Maze11", "observation": {"type": "rad", "crop": 0.5, "cutout": [0.1, 0.5]}},
+        {"env": "Mazes", "size": 7, "pool_size": 0, "observation": "rad"},
+        {"env": "HoleyGrid", "observation": {"type": "rad", "augment": False}},
     ],
 )
-def test_per_copy_path(options: dict[str, Any], critic: str) -> None:
-    """Several agents or a stochastic observation: each run's vec env, stepped as before."""
-    seen = run_batch([options] * 2, steps=200, arrays=False, critic=critic)
+@pytest.mark.parametrize("critic", ["observation", "state"])
+def test_rad_on_the_array_path(options: dict[str, Any], critic: str) -> None:
+    """RAD steps as arrays: every copy's augmentations are drawn from its own generator in the
+    order its env draws them (last observations and resets included), so the same bits."""
+    seen = run_batch([options] * 2, steps=300, arrays=True, critic=critic)
     assert seen["dones"] > 5
+
+
+def test_rad_and_other_types_are_not_one_canvas() -> None:
+    """RAD's draws cannot share a batch's arrays with other observation types of its size (Full):
+    such a batch steps each run's vec env."""
+    options = [
+        {"env": "HoleyGrid", "observation": "rad"},
+        {"env": "HoleyGrid", "observation": "full"},
+    ]
+    run_batch(options, steps=100, arrays=False)
 
 
 def test_keep_drops_runs() -> None:

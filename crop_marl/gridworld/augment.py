@@ -13,7 +13,8 @@ inside this project — so a seed reproduces the same augmentations.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any, ClassVar
 
@@ -81,6 +82,39 @@ def _augment(full_obs: NDArray[Any], rng: np.random.Generator, plan: tuple) -> N
     return out
 
 
+def augment_batch(
+    full_obs: NDArray[Any], rngs: Sequence[np.random.Generator], plan: tuple
+) -> NDArray[np.int8]:
+    """:func:`_augment` of every grid of ``full_obs`` (n, rows, cols), grid k drawing from
+    ``rngs[k]``: the same eight draws per grid, in order, as n calls of it, so the same bits
+    (tests/test_augment.py). The crops are one flat gather and scatter for all grids and the
+    cutouts one mask: the batched trainer's rollouts and evaluations augment every env copy of a
+    step at once."""
+    n, rows, cols = full_obs.shape
+    ch, cw, h0, hn, w0, wn, blank = plan
+    u = np.array([rng.random(8) for rng in rngs]).reshape(n, 8)  # float64, as rng.random(8)
+    # int() of a non-negative float64 is its floor, as astype(int64) is
+    free_rows, free_cols = rows - ch + 1, cols - cw + 1
+    cells = rows * cols
+    window = (np.arange(ch)[:, None] * cols + np.arange(cw)).reshape(-1)  # a crop's flat cells
+    grid = np.arange(n)[:, None] * cells
+    src = (u[:, 0] * free_rows).astype(np.int64) * cols + (u[:, 1] * free_cols).astype(np.int64)
+    dst = (u[:, 2] * free_rows).astype(np.int64) * cols + (u[:, 3] * free_cols).astype(np.int64)
+    out = np.broadcast_to(blank, (n, rows, cols)).copy()
+    out.reshape(-1)[grid + dst[:, None] + window] = full_obs.reshape(-1)[
+        grid + src[:, None] + window
+    ]
+    h = h0 + (u[:, 4] * hn).astype(np.int64)
+    w = w0 + (u[:, 5] * wn).astype(np.int64)
+    y = (u[:, 6] * (rows - h + 1)).astype(np.int64)
+    x = (u[:, 7] * (cols - w + 1)).astype(np.int64)
+    r, c = np.arange(rows), np.arange(cols)
+    in_rows = (r >= y[:, None]) & (r < (y + h)[:, None])  # (n, rows)
+    in_cols = (c >= x[:, None]) & (c < (x + w)[:, None])  # (n, cols)
+    out[in_rows[:, :, None] & in_cols[:, None, :]] = FILL  # a side of 0 cuts nothing
+    return out
+
+
 @dataclass(frozen=True)
 class Rad(ObservationType):
     """RAD on Full Observation, seeded from the env's generator.
@@ -97,6 +131,11 @@ class Rad(ObservationType):
     cutout: tuple[float, float] = (0.04, 0.24)
     augment: bool = True
     seed: int | None = None
+    # shape -> _plan(...): a dict lookup costs less than the lru_cache call, and RAD runs once
+    # per agent and step (bench key obs_us.rad)
+    _plans: dict[tuple[int, ...], tuple] = field(
+        default_factory=dict, init=False, repr=False, compare=False
+    )
     name: ClassVar[str] = "rad"
     params: ClassVar[dict[str, str]] = {
         "crop": "share of each side kept, in (0, 1], default 0.84",
@@ -122,9 +161,6 @@ class Rad(ObservationType):
         if not isinstance(self.augment, (bool, np.bool_)):
             raise ValueError(f"RAD augment must be True or False, got {self.augment!r}")
         object.__setattr__(self, "_rng", np.random.default_rng(self.seed))
-        # shape -> _plan(...): a dict lookup costs less than the lru_cache call, and RAD runs once
-        # per agent and step (bench key obs_us.rad)
-        object.__setattr__(self, "_plans", {})
 
     def space(self, full: Box, agent: Any = None) -> Box:
         return Box(FILL, MAX_CODE, shape=full.shape, dtype=OBS_DTYPE)
@@ -132,10 +168,14 @@ class Rad(ObservationType):
     def observe(self, full_obs, pos, rng):
         if not self.augment:
             return full_obs.astype(OBS_DTYPE, copy=True)
-        plan = self._plans.get(full_obs.shape)
+        return _augment(full_obs, self._rng if rng is None else rng, self.plan(full_obs.shape))
+
+    def plan(self, shape: tuple[int, ...]) -> tuple:
+        """The sizes of an augmentation of a grid of ``shape`` (:func:`augment_batch`'s plan)."""
+        plan = self._plans.get(shape)
         if plan is None:
-            plan = self._plans[full_obs.shape] = _plan(full_obs.shape, self.crop, self.cutout)
-        return _augment(full_obs, self._rng if rng is None else rng, plan)
+            plan = self._plans[shape] = _plan(shape, self.crop, self.cutout)
+        return plan
 
     def describe(self) -> str:
         return f"rad(crop={self.crop},cutout={self.cutout[0]}-{self.cutout[1]})" + (

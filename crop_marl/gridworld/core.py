@@ -101,6 +101,8 @@ class GridCore:
             self.spec = get_spec(str(env), **(maze_options or {}))
         self.layouts = self.spec.layouts
         shape = self.layouts[0].shape
+        self.one_shape = all(layout.shape == shape for layout in self.layouts)
+        """Whether every layout has the first's shape (that of :attr:`full_space` and the state)."""
         capacity = len(_start_cells(self.layouts[0]))
         n = self.spec.n_agents if n_agents is None else n_agents
         self.n_agents = _check_int("n_agents", n, 1, capacity)

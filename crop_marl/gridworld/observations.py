@@ -187,6 +187,8 @@ def observation_params(obs: ObservationType) -> dict[str, Any] | list[Any]:
         return [observation_params(p) for p in obs.parts]
     params: dict[str, Any] = {"type": obs.name}
     for f in fields(obs):  # type: ignore[arg-type]
+        if not f.init:  # a cache (RAD's plans), not a parameter
+            continue
         value = getattr(obs, f.name)
         if isinstance(obs, Object) and f.name == "objects" and value is not None:
             value = [CODE_NAMES[c] for c in value]

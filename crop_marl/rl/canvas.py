@@ -1,13 +1,15 @@
 """One-agent grid copies as arrays: the state, step rule and observations of many episodes at once.
 
-:class:`Canvases` holds C copies of one-agent grids with a deterministic observation (the
+:class:`Canvases` holds C copies of one-agent grids with a deterministic observation or RAD (the
 batched trainer's rollouts, :mod:`crop_marl.rl.multivec`, and greedy or sampled evaluation,
 :mod:`crop_marl.rl.evaluate`): each copy's static cells on a Wall-padded canvas of one shape, its
 agent's position as a flat index into it, and its step count. One step of every copy is a few
 numpy operations (the engine's one-agent rule, ``GridWorld._step_one``): the move, the cell it
 lands on, the reward and whether the episode ends. Observations are read by fancy indexing —
 Radius and Action: a window of offsets around each position; Full: the grid with the agent drawn
-in — or, for other types (e.g. Object), through a (layout, cell) → observation memo.
+in; RAD: that grid augmented, every copy's eight draws from its own generator
+(:func:`~crop_marl.gridworld.augment.augment_batch`) — or, for other types (e.g. Object),
+through a (layout, cell) → observation memo.
 
 Resets are the caller's: it draws the layout and start as the copy's own env would (its
 generator, :meth:`~crop_marl.gridworld.core.GridCore.draw_start` or ``reset``) and places them
@@ -23,6 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ..gridworld.augment import Rad, augment_batch
 from ..gridworld.core import GridCore
 from ..gridworld.crop import Action, Full, Radius
 from ..gridworld.grid import (
@@ -50,9 +53,24 @@ ENDS_ON[[GOAL, HOLE]] = True
 
 
 def arrays_fit(core: GridCore) -> bool:
-    """Whether copies of ``core`` can be stepped as :class:`Canvases` (one agent, a
-    deterministic observation)."""
-    return core.n_agents == 1 and not core.observation.stochastic
+    """Whether copies of ``core`` can be stepped as :class:`Canvases`: one agent, and a
+    deterministic observation or RAD on grids of one shape (its augmentation drawn from each
+    copy's generator, :attr:`Canvases.rngs`)."""
+    if core.n_agents != 1:
+        return False
+    if isinstance(core.observation, Rad):
+        return core.one_shape
+    return not core.observation.stochastic
+
+
+def copies_fit(cores: Sequence[GridCore]) -> bool:
+    """Whether ``cores`` can be stepped together as one :class:`Canvases`: each fits
+    (:func:`arrays_fit`), and RAD copies all augment alike (its draws have no memo to share
+    with other types)."""
+    if not cores or not all(arrays_fit(core) for core in cores):
+        return False
+    types = {core.observation for core in cores}
+    return len(types) == 1 or not any(isinstance(t, Rad) for t in types)
 
 
 class Canvases:
@@ -63,6 +81,9 @@ class Canvases:
             taken as the copies' state (at their current step).
         memo_of: for each copy, which observation memo it shares (copies of one env may share
             one; default: one memo for all).
+        rngs: for each copy, the generator its RAD augmentations draw from (what its env's
+            observation would draw from); needed for RAD only, and kept up to date by the caller
+            when a copy's episode changes generator (:attr:`rngs`).
 
     Attributes:
         cores: the copies' cores, in copy order (C of them).
@@ -75,11 +96,16 @@ class Canvases:
         obs_shape, dtype: one copy's observation shape and dtype.
     """
 
-    def __init__(self, cores: Sequence[GridCore], memo_of: Sequence[int] | None = None):
-        if not cores or not all(arrays_fit(core) for core in cores):
+    def __init__(
+        self,
+        cores: Sequence[GridCore],
+        memo_of: Sequence[int] | None = None,
+        rngs: Sequence[np.random.Generator] | None = None,
+    ):
+        if not copies_fit(cores):
             raise ValueError(
                 "Canvases need at least one core, each of one agent with a "
-                "deterministic observation"
+                "deterministic observation or one RAD on grids of one shape"
             )
         self.cores = list(cores)
         C = self.C = len(self.cores)
@@ -88,6 +114,12 @@ class Canvases:
         shapes = {layout.shape for core in self.cores for layout in core.layouts}
         rows, cols = max(s[0] for s in shapes), max(s[1] for s in shapes)
         self.mode, cells, m = _obs_plan(obs_type, shapes)
+        if self.mode == "rad":
+            if rngs is None or len(rngs) != C:
+                raise ValueError(f"RAD copies need one generator each: {C} copies, rngs={rngs!r}")
+            assert isinstance(obs_type, Rad)
+            self._rad_plan = obs_type.plan(next(iter(shapes)))
+        self.rngs: list[Any] = list(rngs) if rngs is not None else [None] * C
         self.m = m
         self.PR, self.PC = rows + 2 * m, cols + 2 * m
         space = self.cores[0].observation_space
@@ -175,10 +207,14 @@ class Canvases:
             out = self.flat[(base + pos)[:, None] + self._offsets]
             out[:, self._self_cells] = AGENT
             return out.reshape(n, *self.obs_shape)
-        if self.mode == "full":
+        if self.mode in ("full", "rad"):
             out = self.flat[base[:, None] + self._offsets]
             out[np.arange(n), pos] = AGENT  # no margin: the flat cell is the grid's
-            return out.reshape(n, *self.obs_shape)
+            out = out.reshape(n, *self.obs_shape)
+            if self.mode == "full":
+                return out
+            rngs = self.rngs if copies is None else [self.rngs[k] for k in copies.tolist()]
+            return augment_batch(out, rngs, self._rad_plan)
         out = np.empty((n, *self.obs_shape), dtype=self.dtype)
         for i, k in enumerate(range(self.C) if copies is None else copies.tolist()):
             out[i] = self._memo_observe(k)
@@ -206,6 +242,7 @@ class Canvases:
         self.cores = [self.cores[k] for k in idx]
         self._layouts = [self._layouts[k] for k in idx]
         self._memo_of = [self._memo_of[k] for k in idx]
+        self.rngs = [self.rngs[k] for k in idx]
         self.canvas = np.ascontiguousarray(self.canvas[copies])
         self.flat = self.canvas.reshape(-1)
         self.C = len(idx)
@@ -219,7 +256,8 @@ def _obs_plan(
 ) -> tuple[str, list[tuple[int, int]], int]:
     """How the arrays observe: ``("window", cells, margin)`` for Radius and Action, the
     (row, col) deltas of the cells read around the agent and the Wall margin they need;
-    ``("full", cells, 0)`` for Full on one grid shape, every cell from the origin; else
+    ``("full", cells, 0)`` for Full (and RAD without augmentation) on one grid shape, every cell
+    from the origin; ``("rad", cells, 0)`` for RAD, the same cells then augmented; else
     ``("memo", [], 0)``."""
     if isinstance(obs_type, Radius):
         pr, pc = obs_type.rho
@@ -228,7 +266,8 @@ def _obs_plan(
     if isinstance(obs_type, Action):
         cells = list(obs_type.moves)
         return "window", cells, max(max(abs(dr), abs(dc)) for dr, dc in cells)
-    if isinstance(obs_type, Full) and len(shapes) == 1:
+    if isinstance(obs_type, (Full, Rad)) and len(shapes) == 1:
         ((rows, cols),) = shapes
-        return "full", [(r, c) for r in range(rows) for c in range(cols)], 0
+        mode = "rad" if isinstance(obs_type, Rad) and obs_type.augment else "full"
+        return mode, [(r, c) for r in range(rows) for c in range(cols)], 0
     return "memo", [], 0

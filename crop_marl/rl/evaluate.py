@@ -15,7 +15,7 @@ observation logic the Parallel env wraps, without its per-step dicts and infos: 
 through ``GridParallelEnv``'s API (its generator seeded the same way and drawn from in the same
 order;
 tests/test_evaluate.py checks them against a plain loop over that API), about twice as fast. With
-one agent and a deterministic observation (every CROP but RAD) and no recorder, the cores are only
+one agent, a deterministic observation or RAD, and no recorder, the cores are only
 reset: the episodes step as :class:`~crop_marl.rl.canvas.Canvases`, all of them in a few numpy
 operations a step, with the same policy batches in the same order, so the same draws and outcomes
 (tests/test_evaluate.py); on 100 maze episodes that is most of an evaluation's time.
@@ -62,11 +62,68 @@ def sb3_policy(model: Any) -> Policy:
     policy = model.policy
     policy.set_training_mode(False)  # as predict() does; nothing trains while this is in use
     device = policy.device
+    layers = _mlp_actor(policy)
+    if layers is not None:
+        return _lean_act(layers, device)
 
     def act(obs: NDArray[Any], deterministic: bool) -> NDArray[np.int64]:
         with torch.no_grad():
             dist = policy.get_distribution(torch.as_tensor(obs, device=device))
             actions = dist.get_actions(deterministic=deterministic)
+        return actions.cpu().numpy().reshape(-1)
+
+    return act
+
+
+def _mlp_actor(policy: Any) -> list[tuple[torch.Tensor, torch.Tensor, bool]] | None:
+    """The actor of an SB3 ``MlpPolicy`` over a flat Box observation with Discrete actions as
+    (weight, bias, tanh after it) per Linear layer; None for any other policy (which then acts
+    through ``get_distribution``)."""
+    from gymnasium.spaces import Box, Discrete
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+
+    fits = (
+        isinstance(policy.action_space, Discrete)
+        and isinstance(policy.observation_space, Box)
+        and type(policy.pi_features_extractor) is FlattenExtractor
+        and isinstance(policy.action_net, torch.nn.Linear)
+    )
+    if not fits:
+        return None
+    modules = list(policy.mlp_extractor.policy_net) + [policy.action_net]
+    layers: list[tuple[torch.Tensor, torch.Tensor, bool]] = []
+    for module in modules:
+        if isinstance(module, torch.nn.Linear) and module.bias is not None:
+            layers.append((module.weight, module.bias, False))
+        elif type(module) is torch.nn.Tanh and layers and not layers[-1][2]:
+            layers[-1] = (*layers[-1][:2], True)
+        else:
+            return None
+    return layers
+
+
+def _lean_act(
+    layers: list[tuple[torch.Tensor, torch.Tensor, bool]], device: torch.device
+) -> Policy:
+    """``get_distribution(obs).get_actions(deterministic)`` of an MLP actor with the same torch
+    operations in the same order — ``obs.float()`` (SB3's preprocessing of a Box), the Linear and
+    Tanh layers, torch's ``Categorical``: logits normalised by their logsumexp, softmax, then
+    argmax or one multinomial draw per row — without the module calls and distribution objects
+    around them, so the same bits and draws (tests/test_evaluate.py) at a fraction of the cost:
+    an evaluation's policy calls carry ~100 rows each, where that overhead is most of a call."""
+
+    def act(obs: NDArray[Any], deterministic: bool) -> NDArray[np.int64]:
+        with torch.no_grad():
+            x = torch.as_tensor(obs, device=device).float().flatten(1)
+            for weight, bias, tanh in layers:
+                x = torch.nn.functional.linear(x, weight, bias)
+                if tanh:
+                    x = torch.tanh(x)
+            probs = torch.softmax(x - x.logsumexp(dim=-1, keepdim=True), dim=-1)
+            if deterministic:
+                actions = torch.argmax(probs, dim=1)
+            else:
+                actions = torch.multinomial(probs, 1, True).T
         return actions.cpu().numpy().reshape(-1)
 
     return act
@@ -322,19 +379,21 @@ def _play_arrays(
     seed: int,
     options: list[dict[str, Any]] | None,
 ) -> EvalResult:
-    """:func:`_play` for one agent and a deterministic observation, its episodes stepped as
-    :class:`Canvases`: each core only resets (and so draws its layout and start as there), and
-    the policy sees the same batches in the same order (episodes going on, then those begun)."""
+    """:func:`_play` for one agent and a deterministic observation or RAD, its episodes stepped
+    as :class:`Canvases`: each core only resets (and so draws its layout, start and first
+    augmentation as there), later augmentations draw from the episode's generator as its core's
+    steps would, and the policy sees the same batches in the same order (episodes going on, then
+    those begun)."""
     returns = np.zeros((episodes, 1))
     success = np.zeros((episodes, 1), dtype=bool)
     holes = np.zeros((episodes, 1), dtype=bool)
     lengths = np.zeros(episodes, dtype=np.int64)
-    first = [_start(core, e, seed, options).obs[0] for e, core in enumerate(cores)]
-    grid = Canvases(cores)
+    first = [_start(core, e, seed, options) for e, core in enumerate(cores)]
+    grid = Canvases(cores, rngs=[ep.rng for ep in first])  # RAD draws from each episode's
     slot_episode = np.arange(len(cores))  # the episode each slot (core) plays
     slot_return = np.zeros(len(cores))
     order = np.arange(len(cores))  # the slots still playing, in the policy batch's order
-    obs = np.stack(first)
+    obs = np.stack([ep.obs[0] for ep in first])
     next_episode = len(cores)
     while len(order):
         if per_agent:
@@ -352,8 +411,10 @@ def _play_arrays(
             success[e, 0], holes[e, 0] = cell == GOAL, cell == HOLE
             if next_episode < episodes:
                 core = cores[k]
-                begun.append(_start(core, next_episode, seed, options).obs[0])
+                ep = _start(core, next_episode, seed, options)
+                begun.append(ep.obs[0])
                 grid.place(k, core.layout, core.world.positions[0])
+                grid.rngs[k] = ep.rng
                 slot_episode[k], slot_return[k] = next_episode, 0.0
                 started.append(k)
                 next_episode += 1

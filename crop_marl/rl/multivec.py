@@ -11,16 +11,18 @@ Same seeds and actions give the same observations, rewards, dones and infos as s
 own vec env (tests/test_multivec.py), with each copy's own generator drawing what it draws there.
 How a step is computed depends on the env:
 
-- **arrays** (one agent, a deterministic observation): the copies' state is
+- **arrays** (one agent, a deterministic observation or RAD): the copies' state is
   :class:`~crop_marl.rl.canvas.Canvases` — cells on one Wall-padded canvas per copy, positions,
   step counts — and one step is a few numpy operations for all copies: the move, the cell it
   lands on, rewards and ends, and the observation by fancy indexing (other types than Radius,
-  Action and Full through a per-run memo of (layout, cell) → observation). A reset draws the
+  Action, Full and RAD through a per-run memo of (layout, cell) → observation; RAD's
+  augmentation draws from each copy's generator where its env's observation would, the last
+  observation of an episode included). A reset draws the
   layout and starts from the copy's generator through
   :meth:`~crop_marl.gridworld.core.GridCore.draw_start`, and a fixed start draws nothing; a
   critic input of its own (``critic = "state"`` or ``"full"``, on grids of one shape) is read off
   the same canvas: the static cells, and the agent's cell while it is on the grid;
-- **per copy** (several agents or a stochastic observation such as RAD): each run's vec env is
+- **per copy** (several agents, or another stochastic observation): each run's vec env is
   stepped as before.
 
 After the hand-over the runs' vec envs must not be stepped: their copies' generators live on here,
@@ -37,7 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..gridworld.grid import AGENT, GOAL, HOLE
-from .canvas import ENDS_ON, REWARD_ON, Canvases, arrays_fit
+from .canvas import ENDS_ON, REWARD_ON, Canvases, copies_fit
 from .fastvec import NativeVecEnv
 
 Ended = tuple[list[int], list[dict[str, Any]]]
@@ -47,17 +49,10 @@ included where the copy's episode ended)."""
 
 def array_path(natives: Sequence[NativeVecEnv]) -> bool:
     """Whether :class:`MultiRunVecEnv` steps these vec envs as arrays (one agent, deterministic
-    observations; a critic input of their own only on grids of one shape) rather than each on
-    its own."""
-    return all(
-        arrays_fit(v.envs[0].core) and (not v.critic_dim or _one_shape(v.envs[0].core))
-        for v in natives
-    )
-
-
-def _one_shape(core: Any) -> bool:
-    """Whether every layout of ``core`` has the shape of its state (and Full) space."""
-    return all(layout.shape == core.full_space.shape for layout in core.layouts)
+    observations or one RAD, :func:`~crop_marl.rl.canvas.copies_fit`; a critic input of their own
+    only on grids of one shape) rather than each on its own."""
+    cores = [env.core for v in natives for env in v.envs]
+    return copies_fit(cores) and all(not v.critic_dim or v.envs[0].core.one_shape for v in natives)
 
 
 class MultiRunVecEnv:
@@ -120,7 +115,9 @@ class MultiRunVecEnv:
         self.envs = envs
         cores = [env.core for env in envs]
         # every copy on a canvas of one shape (its cores: grid.cores); one run's copies share a memo
-        self.grid = Canvases(cores, memo_of=[k // self.slots for k in range(len(cores))])
+        # RAD's augmentations draw from each copy's own generator, as its env's observation does
+        rngs = [env._np_random for env in envs]
+        self.grid = Canvases(cores, [k // self.slots for k in range(len(cores))], rngs)
         self.fixed = np.array([core.fixed_start for core in cores], dtype=bool)
         # a fixed start's cell, where a reset puts the copy back without drawing
         self._start = self.grid.pos.copy()
