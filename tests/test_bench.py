@@ -61,6 +61,11 @@ def expected_keys() -> set[str]:
             f"train_batched.update_share.{n}",
             f"train_batched.update_ms_per_minibatch.{n}",
         }
+    keys |= {
+        f"numerics.bmm_us.{s}" for s in ("native", "aten_default", "mkl_compatible", "portable")
+    }
+    keys |= {f"numerics.train_batched.steps_per_second.{s}" for s in ("native", "portable")}
+    keys |= {"numerics.portable_time_ratio"}
     return keys
 
 
@@ -141,6 +146,28 @@ def test_sections_can_be_chosen_and_unknown_ones_are_refused() -> None:
     assert not any(k.startswith("env.") for k in result)
     with pytest.raises(ValueError, match="unknown bench sections"):
         bench.run_bench(quick=True, sections=["nope"])
+
+
+def test_numerics_settings_each_run_in_a_process_of_their_own(monkeypatch) -> None:
+    """Each numerics setting's process holds its own pins and no others, whatever the caller's
+    environment holds, and the pinned ones run torch's baseline kernels."""
+    from crop_marl.experiments import bench_numerics
+
+    monkeypatch.setenv("MKL_CBWR", "AVX2")  # a caller's pin must not leak into any setting
+    tiny = replace(bench.QUICK, train_steps=64, train_hyper={"n_steps": 16, "batch_size": 32})
+    seen = {s: bench_numerics._child(s, tiny) for s in ("native", "aten_default", "portable")}
+    assert seen["native"]["environment"] == {"ATEN_CPU_CAPABILITY": None, "MKL_CBWR": None}
+    assert seen["aten_default"]["environment"] == {
+        "ATEN_CPU_CAPABILITY": "default",
+        "MKL_CBWR": None,
+    }
+    assert seen["portable"]["environment"] == {
+        "ATEN_CPU_CAPABILITY": "default",
+        "MKL_CBWR": "COMPATIBLE",
+    }
+    assert seen["aten_default"]["cpu_capability"] == seen["portable"]["cpu_capability"] == "DEFAULT"
+    assert {s for s, f in seen.items() if "steps_per_second" in f} == {"native", "portable"}
+    assert all(f["bmm_us"] > 0 for f in seen.values())
 
 
 @pytest.mark.slow

@@ -47,6 +47,10 @@ Keys of the JSON (stable; every rate in steps per second, CPU time):
   ``eval_share.Mazes7_projected_200k``: the same costs projected to the protocol's 200k budget.
 - ``sweep_scaling``: time(1 worker) / time(2 workers) for the same small set of identical runs;
   ``sweep_seconds.1``, ``sweep_seconds.2``: the wall times.
+- ``numerics.bmm_us.{native,aten_default,mkl_compatible,portable}``,
+  ``numerics.train_batched.steps_per_second.{native,portable}``, ``numerics.portable_time_ratio``:
+  what ``deterministic = "portable"`` costs, each setting in a process of its own
+  (:mod:`crop_marl.experiments.bench_numerics`).
 
 ``meta`` says which mode, machine, load and versions; ``targets`` compares figures with the
 project's performance targets.
@@ -96,6 +100,7 @@ from .bench_keys import (
     batched_key,
     batched_speedup_key,
     env_key,
+    numerics_key,
     obs_key,
     ratio_key,
     rollout_ratio_key,
@@ -103,6 +108,8 @@ from .bench_keys import (
     train_key,
     vec_key,
 )
+from .bench_numerics import SETTINGS as NUMERICS
+from .bench_numerics import TRAINED, bench_numerics
 from .bench_training import bench_batched, bench_eval, bench_sweep, bench_train
 
 SECTIONS: dict[str, Callable[[Budget], dict[str, float]]] = {
@@ -113,6 +120,7 @@ SECTIONS: dict[str, Callable[[Budget], dict[str, float]]] = {
     "batched": bench_batched,
     "eval": bench_eval,
     "sweep": bench_sweep,
+    "numerics": bench_numerics,
 }
 
 
@@ -176,6 +184,11 @@ def run_bench(
 
 def _rate(value: float) -> str:
     return f"{value / 1e3:,.1f}k" if value >= 1e3 else f"{value:,.0f}"
+
+
+def _figure(value: float) -> str:
+    """A target's figure: a rate in thousands, a smaller one (a speed-up) with two decimals."""
+    return _rate(value) if value >= 1e3 else f"{value:.2f}"
 
 
 @dataclass(frozen=True)
@@ -293,10 +306,31 @@ def report_items(result: dict[str, Any]) -> list[TableData | str]:
             f"1 worker {result['sweep_seconds.1']:.1f} s, "
             f"2 workers {result['sweep_seconds.2']:.1f} s → scaling {result['sweep_scaling']:.2f}×"
         )
+    if numerics_key("portable_time_ratio") in result:
+        native = result[numerics_key("bmm_us", "native")]
+        rows = [
+            [
+                setting,
+                f"{result[numerics_key('bmm_us', setting)]:.0f}",
+                f"{result[numerics_key('bmm_us', setting)] / native:.2f}",
+                _rate(result[numerics_key("train_batched.steps_per_second", setting)])
+                if setting in TRAINED
+                else "",
+            ]
+            for setting in NUMERICS
+        ]
+        caption = (
+            f"portable batch / native batch (CPU time): "
+            f"{result[numerics_key('portable_time_ratio')]:.2f}x; each setting in its own process"
+        )
+        title = "numerics: one update-shaped product and the batched trainer, 8 runs"
+        columns = ["setting", "product µs", "× native", "batched steps/s"]
+        items.append(TableData(title, columns, rows, caption))
     if result.get("targets"):
         rows = []
         for target in result["targets"].values():
-            fmt = (lambda v: f"{v:.3f}") if target["target"] < 10 else _rate
+            # a ratio target with three decimals, a count as a rate (12.47 must not read "12")
+            fmt = (lambda v: f"{v:.3f}") if target["target"] < 10 else _figure
             needed = {">=": "≥ ", "<=": "≤ "}[target["direction"]] + fmt(target["target"])
             met = "[green]yes[/]" if target["met"] else "[red]no[/]"
             rows.append([target["what"], fmt(target["value"]), needed, met])

@@ -120,6 +120,12 @@ def batched_key(figure: str, runs: int | str) -> str:
     return f"train_batched.{figure}.{runs}"
 
 
+def numerics_key(figure: str, setting: str | None = None) -> str:
+    """A figure of the numerics section (``bmm_us``, ``train_batched.steps_per_second``,
+    ``portable_time_ratio``) under one of its settings (``native``, ``portable``, …)."""
+    return f"numerics.{figure}" + ("" if setting is None else f".{setting}")
+
+
 TARGETS: dict[str, tuple[str, str, float]] = {  # key: (what, ">=" or "<=", bound)
     **{
         env_key("parallel", "HoleyGrid", o): (

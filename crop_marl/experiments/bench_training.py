@@ -208,15 +208,19 @@ def _train_profile(budget: Budget) -> dict[str, float]:
     return {k: 1e6 / v for k, v in median_rates(samplers, budget.reps).items()}
 
 
-def _batched_sample(n_runs: int, budget: Budget, algo: str = "ppo") -> tuple[float, float, float]:
+def batched_sample(
+    n_runs: int, budget: Budget, algo: str = "ppo", deterministic: str = "off"
+) -> tuple[float, float, float]:
     """(timesteps/s summed over the runs, update share, ms a minibatch step) of the batched
     trainer training ``n_runs`` seeds of HoleyGrid Radius, ``budget.train_steps`` each, with
-    ``algo`` (``"mappo"``: PPO with the centralised critic)."""
+    ``algo`` (``"mappo"``: PPO with the centralised critic) and ``deterministic`` (``"portable"``
+    needs this process started pinned, :mod:`crop_marl.rl.determinism`)."""
     import torch
 
     from ..rl.batched import BatchTrainer, make_run
 
-    runs = [make_run(_batched_config(seed, budget, algo)) for seed in range(n_runs)]
+    configs = [_batched_config(seed, budget, algo, deterministic) for seed in range(n_runs)]
+    runs = [make_run(config) for config in configs]
     trainer = BatchTrainer(runs, torch.device("cpu"))
     t0 = cpu()
     trainer.train()
@@ -227,7 +231,9 @@ def _batched_sample(n_runs: int, budget: Budget, algo: str = "ppo") -> tuple[flo
     return n_runs * model.num_timesteps / took, update / took, 1e3 * update / max(minibatches, 1)
 
 
-def _batched_config(seed: int, budget: Budget, algo: str = "ppo") -> Any:
+def _batched_config(
+    seed: int, budget: Budget, algo: str = "ppo", deterministic: str = "off"
+) -> Any:
     from ..rl.config import RunConfig
 
     return RunConfig(
@@ -239,6 +245,7 @@ def _batched_config(seed: int, budget: Budget, algo: str = "ppo") -> Any:
         n_envs=VEC_COPIES,
         hyperparams=dict(budget.train_hyper),
         trainer="batched",
+        deterministic=deterministic,
     )
 
 
@@ -298,9 +305,9 @@ def bench_batched(budget: Budget) -> dict[str, float]:
                     rates["sb3"] = run.rate
                     continue
                 if what == "mappo":
-                    rates["mappo"] = _batched_sample(8, budget, algo="mappo")[0]
+                    rates["mappo"] = batched_sample(8, budget, algo="mappo")[0]
                     continue
-                rate, share, ms = _batched_sample(int(what), budget)
+                rate, share, ms = batched_sample(int(what), budget)
                 rates[what] = rate
                 samples.setdefault(batched_key("update_share", what), []).append(share)
                 samples.setdefault(batched_key("update_ms_per_minibatch", what), []).append(ms)
