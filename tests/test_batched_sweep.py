@@ -256,6 +256,29 @@ def test_trainer_override_and_spec_errors(tmp_path: Path, capsys: pytest.Capture
         run_sweep(override, out, trainer="batched", dry_run=True)
 
 
+def test_deterministic_override(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """--deterministic sets every run's numerics over the spec's: a portable run's worker pins
+    its kernels (config.json's numerics), spec.json records the option, and a later sweep of the
+    same folder with the other value keeps the finished run and names the difference."""
+    spec = write(tmp_path / "s.toml", SPEC)
+    out = tmp_path / "out"
+    args = ["sweep", str(spec), "--out", str(out), "--seeds", "1", "--only", "*radius*"]
+    assert main([*args, "--deterministic", "portable"]) == 0
+    (d,) = run_dirs(out)
+    saved = json.loads((d / "config.json").read_text())
+    assert saved["config"]["deterministic"] == "portable"
+    assert saved["numerics"]["MKL_CBWR"] == "COMPATIBLE"
+    assert saved["numerics"]["torch_cpu_capability"] == "DEFAULT"
+    resolved = json.loads((out / "spec.json").read_text())
+    assert resolved["options"]["deterministic"] == "portable"
+    assert {r["config"]["deterministic"] for r in resolved["runs"]} == {"portable"}
+    capsys.readouterr()
+    assert main([*args, "--deterministic", "off"]) == 0
+    assert "deterministic 'portable' (planned 'off')" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="deterministic must be one of off, portable, got 'on'"):
+        run_sweep(spec, out, deterministic="on", dry_run=True)
+
+
 def test_train_command_with_the_batched_trainer(tmp_path: Path) -> None:
     code = main(
         [

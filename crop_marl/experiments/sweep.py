@@ -53,7 +53,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..argtypes import positive_float, positive_int
-from ..rl.choices import AUTO_CUDA_RUNS, DEVICES, TRAINERS
+from ..rl.choices import AUTO_CUDA_RUNS, DETERMINISTIC, DEVICES, TRAINERS
 from ..rl.rundir import (
     RunDir,
     check_path,
@@ -136,16 +136,18 @@ def run_sweep(
     trainer: str | None = None,
     device: str = "auto",
     max_batch: int = 8,
+    deterministic: str | None = None,
 ) -> SweepResult:
     """Run every unfinished run of ``spec`` into ``out``; see the module docstring.
 
     ``trainer`` (``"sb3"`` or ``"batched"``) overrides every run's; batched runs train on
-    ``device`` in batches of at most ``max_batch``.
+    ``device`` in batches of at most ``max_batch``. ``deterministic`` (``"off"`` or
+    ``"portable"``) overrides every run's numerics (:mod:`crop_marl.rl.determinism`).
 
     Raises:
         SpecError: a bad spec, ``seeds`` or ``steps_scale``.
-        ValueError: a bad backend, worker count, ``out``, trainer, device or batch size, or a run
-            that the chosen trainer cannot train.
+        ValueError: a bad backend, worker count, ``out``, trainer, device, batch size or
+            ``deterministic``, or a run that the chosen trainer cannot train.
         BackendUnavailable: ``backend="ray"`` without ray installed.
         OSError: ``out`` cannot be written at all (before any run starts).
         KeyboardInterrupt: after stopping the workers (finished runs stay finished).
@@ -163,6 +165,10 @@ def run_sweep(
         raise ValueError(f"device must be one of {', '.join(DEVICES)}, got {device!r}")
     if trainer is not None and trainer not in TRAINERS:
         raise ValueError(f"trainer must be one of {', '.join(TRAINERS)}, got {trainer!r}")
+    if deterministic is not None and deterministic not in DETERMINISTIC:
+        raise ValueError(
+            f"deterministic must be one of {', '.join(DETERMINISTIC)}, got {deterministic!r}"
+        )
     if backend == "ray" and not dry_run:
         import_ray()  # fail before any work
     elif backend == "local" and not dry_run:
@@ -175,6 +181,9 @@ def run_sweep(
     console = console or Console(stderr=True, soft_wrap=True)  # whole lines in logs
     spec = spec if not isinstance(spec, (str, Path)) else load_spec(spec)
     all_runs = spec.runs(seeds=seeds, steps_scale=steps_scale)
+    if deterministic is not None:
+        for run in all_runs:
+            run.config.deterministic = deterministic
     if trainer is not None:
         override_trainer(all_runs, trainer)
     runs = select(all_runs, only)
@@ -196,7 +205,13 @@ def run_sweep(
     if not dry_run:  # first, so that an --out that cannot be written is the only line printed
         write_resolved_spec(
             out,
-            spec.resolved(all_runs, seeds=seeds, steps_scale=steps_scale, only=list(only or [])),
+            spec.resolved(
+                all_runs,
+                seeds=seeds,
+                steps_scale=steps_scale,
+                only=list(only or []),
+                deterministic=deterministic,
+            ),
         )
     console.print(
         f"[bold]sweep {escape(spec.name)}[/] → {escape(str(out))}: {len(runs)} runs, "
@@ -386,6 +401,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             trainer=args.trainer,
             device=args.device,
             max_batch=args.max_batch,
+            deterministic=args.deterministic,
         )
     except BackendUnavailable as err:
         print(f"crop-marl sweep: error: {err}", file=sys.stderr)
@@ -461,6 +477,14 @@ def add_parser(subparsers: Any) -> None:
         type=positive_int,
         default=8,
         help="at most this many batched runs in one worker (default 8)",
+    )
+    p.add_argument(
+        "--deterministic",
+        choices=DETERMINISTIC,
+        default=None,
+        help="every run's numerics instead of the spec's: 'portable' (the same bits on any "
+        "x86-64 CPU) or 'off' (this machine's fastest kernels; e.g. paper.toml in about a third "
+        "of the CPU time, other bits than its committed digests)",
     )
     p.set_defaults(func=cmd_sweep)
 
