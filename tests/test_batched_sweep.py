@@ -277,6 +277,9 @@ def test_deterministic_override(tmp_path: Path, capsys: pytest.CaptureFixture) -
     assert "deterministic 'portable' (planned 'off')" in capsys.readouterr().err
     with pytest.raises(ValueError, match="deterministic must be one of off, portable, got 'on'"):
         run_sweep(spec, out, deterministic="on", dry_run=True)
+    threaded = write(tmp_path / "t.toml", SPEC.replace("n_envs = 2\n", "n_envs = 2\nthreads = 2\n"))
+    with pytest.raises(ValueError, match="--deterministic portable: HoleyGrid/.*threads must be 1"):
+        run_sweep(threaded, out, deterministic="portable", dry_run=True)
 
 
 def test_train_command_with_the_batched_trainer(tmp_path: Path) -> None:

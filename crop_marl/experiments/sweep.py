@@ -181,11 +181,9 @@ def run_sweep(
     console = console or Console(stderr=True, soft_wrap=True)  # whole lines in logs
     spec = spec if not isinstance(spec, (str, Path)) else load_spec(spec)
     all_runs = spec.runs(seeds=seeds, steps_scale=steps_scale)
-    if deterministic is not None:
-        for run in all_runs:
-            run.config.deterministic = deterministic
-    if trainer is not None:
-        override_trainer(all_runs, trainer)
+    for field, value in (("deterministic", deterministic), ("trainer", trainer)):
+        if value is not None:
+            override_field(all_runs, field, value)
     runs = select(all_runs, only)
     if not runs:
         raise ValueError(
@@ -244,18 +242,19 @@ def run_sweep(
     return result
 
 
-def override_trainer(runs: list[PlannedRun], trainer: str) -> None:
-    """Set every run's trainer (``--trainer``), checking that it can train each run.
+def override_field(runs: list[PlannedRun], field: str, value: str) -> None:
+    """Set one config field of every run (``--trainer``, ``--deterministic``), checking each run
+    as it then is (the trainer must be able to train it; a portable run needs one thread).
 
     Raises:
-        ValueError: a run the trainer cannot train (naming the run).
+        ValueError: a run the new value does not fit (naming the option and the run).
     """
     for run in runs:
-        run.config.trainer = trainer
+        setattr(run.config, field, value)
         try:
             run.config.check_fields()
         except ValueError as err:
-            raise ValueError(f"--trainer {trainer}: {run.key}: {err}") from None
+            raise ValueError(f"--{field} {value}: {run.key}: {err}") from None
 
 
 def _execute(
