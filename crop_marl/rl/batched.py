@@ -61,7 +61,8 @@ from __future__ import annotations
 
 import inspect
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -87,6 +88,7 @@ from .algorithms import (
 from .batched_options import unsupported
 from .choices import AUTO_CUDA_RUNS, DEVICES
 from .config import RunConfig
+from .joint_eval import EvalJob, StackedActors, jobs_fit, play_jobs
 from .multivec import MultiRunVecEnv
 from .protocol import ProtocolEval
 from .rollout_policy import RolloutPolicy
@@ -370,7 +372,9 @@ class BatchTrainer:
             total, callback = r.model._setup_learn(r.config.steps, r.callback)
             assert callback is r.callback
             r.t0 = time.perf_counter()
-            callback.on_training_start(locals(), globals())
+        with self._evaluations_played_together("training_start"):
+            for r in self.runs:
+                r.callback.on_training_start(locals(), globals())
         self.obs = np.stack([np.asarray(r.model._last_obs) for r in self.runs])
         self.envs = MultiRunVecEnv([r.venv for r in self.runs], self.obs)
         self.episode_starts = np.ones((len(self.runs), self.slots), dtype=np.float32)
@@ -398,8 +402,9 @@ class BatchTrainer:
             self._update(data)
             self.seconds["update"] += time.process_time() - t0
             ended = [s for s, r in enumerate(self.runs) if r.model.num_timesteps >= r.total]
-            for s in ended:
-                self._finish(s)
+            with self._evaluations_played_together("training_end", ended):
+                for s in ended:
+                    self._finish(s)
             self._drop(ended)
 
     # -- rollouts --------------------------------------------------------------------------------
@@ -410,7 +415,9 @@ class BatchTrainer:
         for s, r in enumerate(self.runs):
             if _may_evaluate(r, self.n_steps * self.slots):
                 self._store(s)  # the callback reads the current policy
-            r.callback.on_rollout_start()
+        with self._evaluations_played_together("rollout_start"):
+            for r in self.runs:
+                r.callback.on_rollout_start()
         T, n, dev, C, D = self.n_steps, self.slots, self.device, self.critic_dim, self.obs_dim
         S = len(self.runs)
         buf = _Collected.empty(T, S, n, S * self.P, self.m, D, dev, C)
@@ -452,9 +459,12 @@ class BatchTrainer:
             new_critic = self._critic_now() if C else self.critic_obs
             stopped, bootstrap = [], []
             last_key = "terminal_critic_observation" if C else "terminal_observation"
-            for s, r in enumerate(self.runs):
+            for r in self.runs:
                 r.model.num_timesteps += n
-                if not r.callback.on_step():
+            with self._evaluations_played_together("step"):
+                going = [s for s, r in enumerate(self.runs) if r.callback.on_step()]
+            for s, r in enumerate(self.runs):
+                if s not in going:
                     stopped.append(s)  # learn() returns at once: nothing of this step is kept
                     continue
                 slots, infos = ended[s]
@@ -481,6 +491,40 @@ class BatchTrainer:
                 policy = self._rollout_policy()
                 host = buf.host() if policy is not None else None
         return self._finish_rollout(buf)
+
+    @contextmanager
+    def _evaluations_played_together(
+        self, hook: str, runs: list[int] | None = None
+    ) -> Iterator[None]:
+        """Around the calls of ``hook`` for the runs ``runs`` (default: all): the evaluations
+        they are about to make, played beforehand all at once (:mod:`crop_marl.rl.joint_eval`)
+        where the rollouts run in numpy (their arithmetic, up to rounding, is then this
+        machine's anyway) and each run has one network; anything not played then (an env that
+        does not fit, a hook that did not evaluate after all) plays or is dropped as before."""
+        due = (
+            [] if self.P != 1 or self._rollout_policy() is None else runs_due(self.runs, hook, runs)
+        )
+        jobs = [
+            EvalJob(s, t.options, t.episodes, t.deterministic, ev.seed)
+            for s in due
+            for ev in [self.runs[s].evaluator]
+            if ev is not None
+            for t in ev.targets
+        ]
+        if jobs and jobs_fit(jobs):
+            t0 = time.perf_counter()
+            results = iter(play_jobs(StackedActors.of(self.stack), jobs))
+            share = (time.perf_counter() - t0) / len(due)
+            for s in due:
+                ev = self.runs[s].evaluator
+                assert ev is not None
+                ev.played = ([next(results) for _ in ev.targets], share)
+        try:
+            yield
+        finally:
+            for r in self.runs:
+                if r.evaluator is not None:
+                    r.evaluator.played = None
 
     def _rollout_policy(self) -> RolloutPolicy | None:
         """The numpy rollout step for the current stack; None: the torch path (on CUDA, for
@@ -635,6 +679,13 @@ class BatchTrainer:
         if ended and keep:
             self.envs.keep(keep)
         return keep
+
+
+def runs_due(runs: list[BatchRun], hook: str, among: list[int] | None = None) -> list[int]:
+    """The indices (of ``among``, default all) of the runs whose evaluator evaluates on the next
+    call of ``hook`` (:meth:`~crop_marl.rl.protocol.ProtocolEval.evaluates_on`)."""
+    indices = range(len(runs)) if among is None else among
+    return [s for s in indices if (ev := runs[s].evaluator) is not None and ev.evaluates_on(hook)]
 
 
 def _may_evaluate(run: BatchRun, rollout: int) -> bool:

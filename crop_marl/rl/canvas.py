@@ -111,7 +111,8 @@ class Canvases:
         C = self.C = len(self.cores)
         obs_types = {core.observation for core in self.cores}
         obs_type = obs_types.pop() if len(obs_types) == 1 else None
-        shapes = {layout.shape for core in self.cores for layout in core.layouts}
+        distinct = {id(core): core for core in self.cores}.values()  # copies may share a core
+        shapes = {layout.shape for core in distinct for layout in core.layouts}
         rows, cols = max(s[0] for s in shapes), max(s[1] for s in shapes)
         self.mode, cells, m = _obs_plan(obs_type, shapes)
         if self.mode == "rad":

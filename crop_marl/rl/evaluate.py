@@ -264,7 +264,9 @@ class _Episode:
     length: int = 0
 
 
-def _start(core: GridCore, e: int, seed: int, options: list[dict[str, Any]] | None) -> _Episode:
+def start_episode(
+    core: GridCore, e: int, seed: int, options: list[dict[str, Any]] | None
+) -> _Episode:
     """Reset ``core`` for episode ``e`` exactly as ``GridParallelEnv.reset(seed=seed + e)``."""
     rng, _ = seeding.np_random(seed + e)
     obs = core.reset(rng, None if options is None else options[e])
@@ -272,7 +274,7 @@ def _start(core: GridCore, e: int, seed: int, options: list[dict[str, Any]] | No
     return _Episode(e, core, rng, list(range(n)), obs, [0.0] * n, [False] * n, [False] * n)
 
 
-def _cores(env_options: dict[str, Any], count: int) -> list[GridCore]:
+def eval_cores(env_options: dict[str, Any], count: int) -> list[GridCore]:
     """``count`` cores of the env, kept between evaluations: a reset rebuilds all of a core's
     episode state, and building 100 of them is a cost every evaluation would pay again (bench key
     ``eval_seconds_per_evaluation.Mazes7``)."""
@@ -307,7 +309,7 @@ def _play(
     options: list[dict[str, Any]] | None,
     record: Recorder | None = None,
 ) -> EvalResult:
-    cores = _cores(env_options, min(episodes, MAX_PARALLEL))
+    cores = eval_cores(env_options, min(episodes, MAX_PARALLEL))
     n_agents = cores[0].n_agents
     check_agent_count(policy, n_agents, f"env {env_options.get('env')!r}")
     per_agent = policy_agents(policy) is not None
@@ -319,7 +321,7 @@ def _play(
     collisions = np.zeros(episodes, dtype=np.int64)
     lengths = np.zeros(episodes, dtype=np.int64)
 
-    running = [_start(core, e, seed, options) for e, core in enumerate(cores)]
+    running = [start_episode(core, e, seed, options) for e, core in enumerate(cores)]
     next_episode = len(running)
     if record is not None:
         for ep in running:
@@ -362,7 +364,7 @@ def _play(
             returns[e], success[e], holes[e] = ep.returns, ep.success, ep.holes
             collisions[e], lengths[e] = ep.collisions, ep.length
             if next_episode < episodes:
-                started.append(_start(core, next_episode, seed, options))
+                started.append(start_episode(core, next_episode, seed, options))
                 if record is not None:
                     record(next_episode, core.world)
                 next_episode += 1
@@ -388,7 +390,7 @@ def _play_arrays(
     success = np.zeros((episodes, 1), dtype=bool)
     holes = np.zeros((episodes, 1), dtype=bool)
     lengths = np.zeros(episodes, dtype=np.int64)
-    first = [_start(core, e, seed, options) for e, core in enumerate(cores)]
+    first = [start_episode(core, e, seed, options) for e, core in enumerate(cores)]
     grid = Canvases(cores, rngs=[ep.rng for ep in first])  # RAD draws from each episode's
     slot_episode = np.arange(len(cores))  # the episode each slot (core) plays
     slot_return = np.zeros(len(cores))
@@ -411,7 +413,7 @@ def _play_arrays(
             success[e, 0], holes[e, 0] = cell == GOAL, cell == HOLE
             if next_episode < episodes:
                 core = cores[k]
-                ep = _start(core, next_episode, seed, options)
+                ep = start_episode(core, next_episode, seed, options)
                 begun.append(ep.obs[0])
                 grid.place(k, core.layout, core.world.positions[0])
                 grid.rngs[k] = ep.rng

@@ -52,6 +52,7 @@ class ProtocolEval(BaseCallback):
             else:
                 self.targets.append(target)
         self.next_eval = 0
+        self._before_update = config.eval_timing == "before_update"
         self._fresh = self._stop = False
         self.rows: list[dict[str, float]] = []
         self.eval_seconds = 0.0
@@ -61,18 +62,30 @@ class ProtocolEval(BaseCallback):
         self.acting: Any = None
         """What acts in evaluations: None, the trained model; else e.g. an
         :class:`~crop_marl.rl.algorithms.AgentModels` (a run with separate parameters)."""
+        self.played: tuple[list[EvalResult], float] | None = None
+        """The next evaluation's results, one per target, and the seconds they took, when they
+        were played beforehand (the batched trainer plays its runs' evaluations together,
+        :mod:`crop_marl.rl.joint_eval`); the evaluation takes them instead of playing."""
+
+    def evaluates_on(self, hook: str) -> bool:
+        """Whether the next call of ``hook`` (``training_start``, ``rollout_start``, ``step`` or
+        ``training_end``) evaluates, asked just before it (the model's step count already
+        advanced for ``step``); changes nothing. The hooks decide by the same tests."""
+        if hook == "training_start":
+            return True
+        if hook == "training_end":
+            return self._final_due()
+        steps = self.model.num_timesteps if hook == "step" else self.num_timesteps
+        return steps >= self.next_eval and self._before_update == (hook == "step")
 
     def evaluate_all(self) -> dict[str, float]:
         t0 = time.perf_counter()
-        policy = sb3_policy(self.model if self.acting is None else self.acting)
         row: dict[str, float] = {"steps": float(self.num_timesteps)}
-        for target in self.targets:
-            result: EvalResult = run_episodes(
-                policy, target.options, target.episodes, target.deterministic, self.seed
-            )
+        results, earlier = self._results()
+        for target, result in zip(self.targets, results, strict=True):
             for key, value in result.summary().items():
                 row[f"{target.label}/{key}"] = value
-        took = time.perf_counter() - t0
+        took = time.perf_counter() - t0 + earlier
         self.eval_seconds += took
         row["wall_time"] = time.perf_counter() - self.start_time
         row["eval_seconds"] = took
@@ -83,6 +96,21 @@ class ProtocolEval(BaseCallback):
         self.logger.dump(self.num_timesteps)
         self.rows.append(row)
         return row
+
+    def _results(self) -> tuple[list[EvalResult], float]:
+        """Each target's results (those played beforehand, if any) and the seconds spent on
+        them before this call."""
+        if self.played is not None:
+            results, seconds = self.played
+            self.played = None
+            if len(results) != len(self.targets):
+                raise ValueError(f"{len(results)} results played for {len(self.targets)} targets")
+            return results, seconds
+        policy = sb3_policy(self.model if self.acting is None else self.acting)
+        return [
+            run_episodes(policy, t.options, t.episodes, t.deterministic, self.seed)
+            for t in self.targets
+        ], 0.0
 
     def _write(self, row: dict[str, float]) -> None:
         path = self.run_dir.metrics_file
@@ -106,7 +134,6 @@ class ProtocolEval(BaseCallback):
         self._fresh = True
         self._stop = False
         self.next_eval = self.config.eval_every
-        self._before_update = self.config.eval_timing == "before_update"
 
     def _due(self) -> bool:
         if self.num_timesteps < self.next_eval:
@@ -137,12 +164,14 @@ class ProtocolEval(BaseCallback):
         # The end of training: score the final model, unless that row exists. Before-update
         # timing scores the model before the last update at the final step count and, as the
         # paper's code, leaves it at that (the saved model then has that one update more).
-        if self._before_update:
-            if self.rows[-1]["steps"] < self.num_timesteps:
-                self.evaluate_all()
-        elif not self._fresh:
+        if self._final_due():
             self.evaluate_all()
         self.close()
+
+    def _final_due(self) -> bool:
+        if self._before_update:
+            return self.rows[-1]["steps"] < self.num_timesteps
+        return not self._fresh
 
     def close(self) -> None:
         """Close metrics.csv (also when training failed)."""

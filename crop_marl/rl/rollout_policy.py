@@ -12,7 +12,7 @@ into preallocated buffers.
 
 The arithmetic is torch's up to rounding: numpy's BLAS sums the products in its own order, so
 logits and values differ from :meth:`~crop_marl.rl.stacked.StackedActorCritic.forward`'s by a few
-float32 ulps (tests/test_rollout_policy.py bounds it), and a draw whose uniform lies within that
+float32 ulps (tests/test_batched_rollout.py bounds it), and a draw whose uniform lies within that
 distance of a cumulative probability can take the neighbouring action (about once in 10⁷ draws).
 """
 

@@ -259,12 +259,12 @@ class StackedActorCritic:
         if self.C is None:
             pre1 = torch.bmm(x, self.w1)  # (S, n, 2H): both nets' first layers at once
             # tanh writes each net's half into its own slab of h1: (S, n, 2, H) → (2, S, n, H)
-            _tanh(pre1.view(S, n, 2, H).permute(2, 0, 1, 3), out=h1[..., :H])
+            tanh_into(pre1.view(S, n, 2, H).permute(2, 0, 1, 3), out=h1[..., :H])
         else:
             assert self.w1v is not None
-            _tanh(torch.bmm(x, self.w1), out=h1[0, ..., :H])
-            _tanh(torch.bmm(self._critic_input(x, critic_x), self.w1v), out=h1[1, ..., :H])
-        _tanh(torch.bmm(h1.view(2 * S, n, H + 1), self.w2), out=h2[..., :H])
+            tanh_into(torch.bmm(x, self.w1), out=h1[0, ..., :H])
+            tanh_into(torch.bmm(self._critic_input(x, critic_x), self.w1v), out=h1[1, ..., :H])
+        tanh_into(torch.bmm(h1.view(2 * S, n, H + 1), self.w2), out=h2[..., :H])
         # the heads' product transposed, (2S, A, n): with A columns MKL is several times slower
         # than with A rows (bench: 95 → 34 µs at 8 runs × 64)
         out = torch.bmm(self.w3.transpose(1, 2), h2.transpose(1, 2)).transpose(1, 2)
@@ -355,7 +355,7 @@ def orthogonal(rows: int, cols: int, gain: float, rng: np.random.Generator) -> N
     return (gain * q).astype(np.float32)
 
 
-def _tanh(x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+def tanh_into(x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     """tanh(x) into ``out`` as 2·σ(2x) − 1, ``x`` a temporary (scaled in place): torch's CPU
     tanh costs about twice its sigmoid at these sizes; the two agree to a few float32 ulps of 1
     (|Δ| ≤ 2.4e-7)."""
