@@ -86,6 +86,36 @@ def test_plan_jobs_groups_batched_runs_by_key() -> None:
         plan_jobs(few, max_batch=0)
 
 
+def test_jobs_come_longest_first() -> None:
+    """Longest-first: the largest summed budget first, equal ones in the runs' order, and jobs
+    that may stop early after all others, so two workers end at about the same time."""
+    spec = parse_spec(
+        {
+            "seeds": 2,
+            "defaults": {"n_envs": 2, "trainer": "batched", "hyperparams": {"n_steps": 256}},
+            "experiment": [
+                {"env": "HoleyGrid", "steps": 4096, "stop": 40},  # the largest budget, may stop
+                {"env": "Maze7", "steps": 512},
+                {"env": "Maze11", "steps": 1024},
+            ],
+            # Full: another observation size on each env, so one batch per experiment
+            "method": [{"observation": "full"}, {"observation": "action", "trainer": "sb3"}],
+        }
+    )
+    jobs = plan_jobs(spec.runs(), workers=2, max_batch=8)
+    assert [(job[0].key.split("/")[1], len(job)) for job in jobs] == [
+        ("Maze11__full-ppo__s0", 2),  # 2 × 1024 steps
+        ("Maze7__full-ppo__s0", 2),  # 2 × 512: as long as each of the next two, and before them
+        ("Maze11__action-ppo__s0", 1),
+        ("Maze11__action-ppo__s1", 1),
+        ("Maze7__action-ppo__s0", 1),
+        ("Maze7__action-ppo__s1", 1),
+        ("HoleyGrid__full-ppo__s0", 2),
+        ("HoleyGrid__action-ppo__s0", 1),
+        ("HoleyGrid__action-ppo__s1", 1),
+    ]
+
+
 def test_batched_sweep_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     spec = write(tmp_path / "s.toml", SPEC)
     out = tmp_path / "out"

@@ -46,6 +46,7 @@ def expected_keys() -> set[str]:
     }
     keys |= {"eval_share.Mazes7", "eval_share.Mazes7_projected_200k"}
     keys |= {"eval_seconds_per_evaluation.Mazes7"}
+    keys |= {f"eval_{k}.Mazes7.8" for k in ("joint_speedup", "joint_seconds", "alone_seconds")}
     keys |= {"sweep_scaling", "sweep_seconds.1", "sweep_seconds.2"}
     keys |= {"train_batched_speedup", "train_batched_speedup_32", "train_batched_speedup_1"}
     keys |= {"train_batched.steps_per_second.sb3"}
@@ -136,6 +137,11 @@ def test_tables_are_built_from_the_figures_alone(capsys) -> None:
     assert rad[-1] == f"{result['train_ratio_to_ceiling_native_fast_torch.rad']:.3f}"
     lines = [item for item in items if isinstance(item, str)]
     assert any(line.startswith("evaluation share of a 8,192-step Mazes7 run") for line in lines)
+    joint = result["eval_joint_speedup.Mazes7.8"]
+    assert any(
+        line.startswith("one evaluation point of 8 runs") and f"{joint:.2f}×" in line
+        for line in lines
+    )
     bench.print_tables(result)
     assert "crop-marl bench" in capsys.readouterr().out
 

@@ -45,6 +45,10 @@ Keys of the JSON (stable; every rate in steps per second, CPU time):
 - ``eval_share.Mazes7``: share of a short :func:`crop_marl.rl.train.train` run's wall time spent in
   evaluation (Radius, 100 stochastic episodes on Mazes7 and Maze7 every 8192 steps);
   ``eval_share.Mazes7_projected_200k``: the same costs projected to the protocol's 200k budget.
+  ``eval_alone_seconds.Mazes7.8``, ``eval_joint_seconds.Mazes7.8``: CPU seconds of one evaluation
+  point of 8 runs (Mazes7 and Maze7, 100 sampled episodes each), every evaluation played alone
+  and all played together (:mod:`crop_marl.rl.joint_eval`); ``eval_joint_speedup.Mazes7.8``
+  their ratio.
 - ``sweep_scaling``: time(1 worker) / time(2 workers) for the same small set of identical runs;
   ``sweep_seconds.1``, ``sweep_seconds.2``: the wall times.
 - ``numerics.bmm_us.{native,aten_default,mkl_compatible,portable}``,
@@ -79,7 +83,11 @@ from .bench_keys import (
     BATCHED_OBS,
     BATCHED_RUNS,
     ENVS,
+    EVAL_ALONE_SECONDS_KEY,
     EVAL_ENV,
+    EVAL_JOINT_KEY,
+    EVAL_JOINT_RUNS,
+    EVAL_JOINT_SECONDS_KEY,
     EVAL_PROJECTED_KEY,
     EVAL_SECONDS_KEY,
     EVAL_SHARE_KEY,
@@ -298,6 +306,12 @@ def report_items(result: dict[str, Any]) -> list[TableData | str]:
             f"evaluation share of a {meta['budget']['eval_steps']:,}-step {EVAL_ENV} run: "
             f"{result[EVAL_SHARE_KEY]:.1%} ({result[EVAL_SECONDS_KEY]:.2f} s an evaluation; "
             f"projected to 200k steps: {result[EVAL_PROJECTED_KEY]:.1%})"
+        )
+    if EVAL_JOINT_KEY in result:
+        items.append(
+            f"one evaluation point of {EVAL_JOINT_RUNS} runs: played alone "
+            f"{result[EVAL_ALONE_SECONDS_KEY]:.2f} s, together "
+            f"{result[EVAL_JOINT_SECONDS_KEY]:.2f} s → {result[EVAL_JOINT_KEY]:.2f}×"
         )
     if "sweep_scaling" in result:
         items.append(

@@ -94,6 +94,18 @@ EVAL_PROJECTED_KEY = f"eval_share.{EVAL_ENV}_projected_200k"
 EVAL_SECONDS_KEY = f"eval_seconds_per_evaluation.{EVAL_ENV}"
 
 
+EVAL_JOINT_RUNS = 8
+
+
+EVAL_JOINT_KEY = f"eval_joint_speedup.{EVAL_ENV}.{EVAL_JOINT_RUNS}"
+
+
+EVAL_JOINT_SECONDS_KEY = f"eval_joint_seconds.{EVAL_ENV}.{EVAL_JOINT_RUNS}"
+
+
+EVAL_ALONE_SECONDS_KEY = f"eval_alone_seconds.{EVAL_ENV}.{EVAL_JOINT_RUNS}"
+
+
 BATCHED_RUNS = (1, 8, 32)
 
 

@@ -29,8 +29,12 @@ from .bench_envs import cpu, make_project_vec, median_rates, sampler, timed, vec
 from .bench_keys import (
     BATCHED_OBS,
     BATCHED_RUNS,
+    EVAL_ALONE_SECONDS_KEY,
     EVAL_BUDGET,
     EVAL_ENV,
+    EVAL_JOINT_KEY,
+    EVAL_JOINT_RUNS,
+    EVAL_JOINT_SECONDS_KEY,
     EVAL_PROJECTED_KEY,
     EVAL_SECONDS_KEY,
     EVAL_SHARE_KEY,
@@ -350,6 +354,66 @@ def bench_eval(budget: Budget) -> dict[str, float]:
         EVAL_SHARE_KEY: summary["eval_share"],
         EVAL_PROJECTED_KEY: projected,
         EVAL_SECONDS_KEY: per_eval,
+        **bench_joint_eval(budget),
+    }
+
+
+def bench_joint_eval(budget: Budget) -> dict[str, float]:
+    """CPU seconds of one evaluation point of a batch of ``EVAL_JOINT_RUNS`` Radius runs on
+    ``EVAL_ENV`` and its evaluating env (the protocol's 100 sampled episodes each, fresh
+    policies): each run's evaluations played alone (``run_episodes``, what portable batches
+    and SB3 runs do) and all of them together (:mod:`crop_marl.rl.joint_eval`, native CPU
+    batches), medians over interleaved rounds after one of each to build cores and starts."""
+    import torch
+
+    from ..rl.batched import make_run
+    from ..rl.config import RunConfig
+    from ..rl.evaluate import run_episodes, sb3_policy
+    from ..rl.joint_eval import EvalJob, StackedActors, play_jobs
+    from ..rl.stacked import StackedActorCritic
+    from ..rl.targets import resolve_targets
+
+    configs = [
+        RunConfig(env=EVAL_ENV, observation="radius", seed=s, steps=64, trainer="batched")
+        for s in range(EVAL_JOINT_RUNS)
+    ]
+    models = [make_run(c).model for c in configs]
+    targets = resolve_targets(configs[0])
+    space = models[0].observation_space
+    stack = StackedActorCritic(len(models), int(np.prod(space.shape)), 4, "cpu")
+    for s, model in enumerate(models):
+        stack.load_sb3(s, model.policy, seed=s)
+    jobs = [
+        EvalJob(s, t.options, t.episodes, t.deterministic, 1000 * (s + 1))
+        for s in range(len(models))
+        for t in targets
+    ]
+
+    def alone() -> None:
+        for job in jobs:
+            policy = sb3_policy(models[job.net])
+            run_episodes(policy, job.env_options, job.episodes, job.deterministic, job.seed)
+
+    def together() -> None:
+        play_jobs(StackedActors.of(stack), jobs)
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        seconds: dict[str, list[float]] = {"alone": [], "together": []}
+        for _ in range(1 + budget.train_reps):
+            for name, play in (("alone", alone), ("together", together)):
+                t0 = time.process_time()
+                play()
+                seconds[name].append(time.process_time() - t0)
+    finally:
+        torch.set_num_threads(threads)
+    alone_s = statistics.median(seconds["alone"][1:])
+    together_s = statistics.median(seconds["together"][1:])
+    return {
+        EVAL_ALONE_SECONDS_KEY: alone_s,
+        EVAL_JOINT_SECONDS_KEY: together_s,
+        EVAL_JOINT_KEY: alone_s / together_s,
     }
 
 

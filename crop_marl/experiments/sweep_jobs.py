@@ -136,8 +136,8 @@ def plan_jobs(
 ) -> list[list[PlannedRun]]:
     """The sweep's units of work: one job per SB3 run; batched runs grouped by
     :func:`crop_marl.rl.batched.batch_key` into near-equal batches of at most ``max_batch``,
-    split further (largest first) while there are fewer jobs than ``workers``. Jobs come in the
-    order of their first run.
+    split further (largest first) while there are fewer jobs than ``workers``. Jobs come longest
+    first (:func:`job_order`), so that the workers run out of work at about the same time.
 
     Raises:
         ValueError: ``max_batch`` below 1.
@@ -164,7 +164,17 @@ def plan_jobs(
     order = {id(r): i for i, r in enumerate(runs)}
     for batch in batches:
         batch.sort(key=lambda r: order[id(r)])
-    return sorted(singles + batches, key=lambda job: order[id(job[0])])
+    jobs = sorted(singles + batches, key=lambda job: order[id(job[0])])
+    return sorted(jobs, key=job_order)  # stable: equal estimates keep the runs' order
+
+
+def job_order(job: list[PlannedRun]) -> tuple[bool, int]:
+    """The sort key that puts longer jobs first (greedy longest-first scheduling): a job's
+    step budgets summed, the estimate of its cost; a job with a run that may stop early (a
+    ``stop`` return) goes after every job that cannot, its cost being unknown and, for the
+    holey grids' early stop, usually a fraction of its budget."""
+    may_stop = any(r.config.stop is not None for r in job)
+    return may_stop, -sum(r.config.steps for r in job)
 
 
 def not_started(run: PlannedRun, cause: Outcome) -> Outcome:

@@ -19,6 +19,11 @@ several such runs together. What the runs share is stepped as one batch:
   arithmetic up to float32 rounding; a critic input of its own included);
   ``BatchTrainer(rollout_forward="torch")``, on CUDA or with ``deterministic = "portable"``: the
   stack's torch pass.
+- **evaluations** (with the numpy rollout pass, one network per run): the evaluations the runs'
+  callbacks are about to make, played together just before the hook that makes them
+  (:mod:`crop_marl.rl.joint_eval`: one actor pass a step for every episode of every run, the
+  same outcomes as each evaluation alone up to float32 rounding); the callbacks then take those
+  results. Portable runs evaluate alone (``run_episodes``, their bits).
 
 Everything else of a run is SB3's own, on an SB3 model built per run exactly as
 :func:`crop_marl.rl.train.train` builds it (same seed, so the same initial parameters): its
@@ -501,39 +506,38 @@ class BatchTrainer:
         where the rollouts run in numpy (their arithmetic, up to rounding, is then this
         machine's anyway) and each run has one network; anything not played then (an env that
         does not fit, a hook that did not evaluate after all) plays or is dropped as before."""
-        due = (
-            [] if self.P != 1 or self._rollout_policy() is None else runs_due(self.runs, hook, runs)
-        )
+        given: list[ProtocolEval] = []
+        due = runs_due(self.runs, hook, runs) if self.P == 1 and self._numpy_rollouts() else []
+        evaluators = [ev for s in due if (ev := self.runs[s].evaluator) is not None]
         jobs = [
             EvalJob(s, t.options, t.episodes, t.deterministic, ev.seed)
-            for s in due
-            for ev in [self.runs[s].evaluator]
-            if ev is not None
+            for s, ev in zip(due, evaluators, strict=True)
             for t in ev.targets
         ]
         if jobs and jobs_fit(jobs):
             t0 = time.perf_counter()
             results = iter(play_jobs(StackedActors.of(self.stack), jobs))
-            share = (time.perf_counter() - t0) / len(due)
-            for s in due:
-                ev = self.runs[s].evaluator
-                assert ev is not None
+            share = (time.perf_counter() - t0) / len(evaluators)
+            for ev in evaluators:
                 ev.played = ([next(results) for _ in ev.targets], share)
+                given.append(ev)
         try:
             yield
         finally:
-            for r in self.runs:
-                if r.evaluator is not None:
-                    r.evaluator.played = None
+            for ev in given:
+                ev.played = None
+
+    def _numpy_rollouts(self) -> bool:
+        """Whether rollouts take the numpy pass: on the CPU, unless ``deterministic =
+        "portable"`` (whose bits must not depend on numpy's CPU-dispatched kernels) or
+        ``rollout_forward="torch"`` says otherwise."""
+        portable = determinism.wants_portable(r.config for r in self.runs)
+        return self.rollout_forward == "numpy" and self.device.type == "cpu" and not portable
 
     def _rollout_policy(self) -> RolloutPolicy | None:
         """The numpy rollout step for the current stack; None: the torch path (on CUDA, for
-        ``deterministic = "portable"`` runs, whose bits must not depend on numpy's CPU-dispatched
-        kernels, or asked for with ``rollout_forward="torch"``)."""
-        portable = determinism.wants_portable(r.config for r in self.runs)
-        if self.rollout_forward != "numpy" or self.device.type != "cpu":
-            return None
-        return None if portable else RolloutPolicy(self.stack, self.m)
+        portable runs, or asked for)."""
+        return RolloutPolicy(self.stack, self.m) if self._numpy_rollouts() else None
 
     def _bootstrap(self, rewards: NDArray[np.float32], items: list[tuple[int, int, Any]]) -> None:
         """SB3's timeout bootstrap: ``reward += γ · V(terminal observation)`` where the step
