@@ -399,3 +399,23 @@ def test_before_update_timing_matches_sb3(tmp_path: Path, stop: float | None) ->
     assert evaluated(tmp_path / "b")[:2] == evaluated(tmp_path / "s")[:2]  # 0 and before update 1
     if stop is not None:
         assert sb["steps"] == 256  # the first rollout's evaluation stops it, before any update
+
+
+@pytest.mark.parametrize("P", [1, 2])
+def test_explained_variances_are_sb3s_per_run(P: int) -> None:
+    """All runs at once, each over its own networks' samples, as SB3's explained_variance."""
+    from stable_baselines3.common.utils import explained_variance
+
+    from crop_marl.rl.batched import explained_variances
+
+    rng = np.random.default_rng(0)
+    R, T, m = 3, 5, 4
+    values = rng.standard_normal((T, R * P, m)).astype(np.float32)
+    returns = (values + rng.standard_normal((T, R * P, m))).astype(np.float32)
+    returns[:, :P] = 1.0  # run 0: constant returns, explained variance undefined (nan)
+    got = explained_variances(values, returns, R)
+    for s in range(R):
+        nets = slice(s * P, (s + 1) * P)
+        want = explained_variance(values[:, nets].reshape(-1), returns[:, nets].reshape(-1))
+        np.testing.assert_allclose(got[s], want, rtol=1e-5)
+    assert np.isnan(got[0])

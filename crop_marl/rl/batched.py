@@ -65,6 +65,7 @@ or the agent count); learning rates, clip ranges, loss weights,
 from __future__ import annotations
 
 import inspect
+import math
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -79,7 +80,6 @@ from numpy.typing import NDArray
 from stable_baselines3.common.callbacks import CallbackList
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.torch_layers import FlattenExtractor
-from stable_baselines3.common.utils import explained_variance
 
 from ..gridworld.core import GridCore
 from . import determinism, schedules
@@ -358,6 +358,8 @@ class BatchTrainer:
 
     def _per_run(self, values: NDArray[Any], s: int) -> float:
         """Run ``s``'s figure from a per-network (R·P,) array: the mean over its networks."""
+        if self.P == 1:
+            return float(values[s])
         return float(np.mean(values[s * self.P : (s + 1) * self.P]))
 
     def _critic_now(self) -> NDArray[np.int8]:
@@ -579,10 +581,7 @@ class BatchTrainer:
             gammas,
             lambdas,
         )
-        self._explained = [
-            _explained_variance(values[:, s * P : (s + 1) * P], returns[:, s * P : (s + 1) * P])
-            for s in range(len(self.runs))
-        ]
+        self._explained = explained_variances(values, returns, len(self.runs))
         dev = self.device
         return Rollout(
             obs=flatten_steps(buf.obs).contiguous(),
@@ -759,8 +758,24 @@ def _sample(logits: torch.Tensor, uniforms: torch.Tensor) -> tuple[torch.Tensor,
     return actions, torch.gather(log_softmax, 2, actions[..., None])[..., 0]
 
 
-def _explained_variance(values: NDArray[np.float32], returns: NDArray[np.float32]) -> float:
-    return float(explained_variance(values.reshape(-1), returns.reshape(-1)))
+def explained_variances(
+    values: NDArray[np.float32], returns: NDArray[np.float32], runs: int
+) -> list[float]:
+    """SB3's ``explained_variance(values, returns)`` of each run, all at once (an A2C rollout is
+    20 samples, where one call per run was a visible share of the batch's time).
+
+    Args:
+        values, returns: (T, R·P, m) per network (run s: networks s·P to (s + 1)·P).
+        runs: R.
+    """
+    T = values.shape[0]
+    v = values.reshape(T, runs, -1).swapaxes(0, 1).reshape(runs, -1)
+    y = returns.reshape(T, runs, -1).swapaxes(0, 1).reshape(runs, -1)
+    var_y = y.var(axis=1)
+    residual = (y - v).var(axis=1)
+    return [
+        math.nan if vy == 0 else float(1 - r / vy) for vy, r in zip(var_y, residual, strict=True)
+    ]
 
 
 def train_batch(

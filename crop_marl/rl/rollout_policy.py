@@ -46,6 +46,7 @@ class RolloutPolicy:
         self._pre2 = np.empty((2 * S, n, H), dtype=np.float32)
         self._h2 = np.ones((2 * S, n, H + 1), dtype=np.float32)
         self._out = np.empty((2 * S, n, A), dtype=np.float32)
+        self._runs, self._slots = np.arange(S)[:, None], np.arange(n)[None, :]
 
     def act(
         self,
@@ -87,7 +88,7 @@ class RolloutPolicy:
         cdf = np.exp(log_softmax).cumsum(-1)
         actions = (cdf <= uniforms[..., None]).sum(-1)
         np.minimum(actions, self.A - 1, out=actions)
-        log_probs = np.take_along_axis(log_softmax, actions[..., None], 2)[..., 0]
+        log_probs = log_softmax[self._runs, self._slots, actions]  # (take_along_axis: 5× slower)
         return actions.astype(np.int64, copy=False), log_probs, values
 
 
