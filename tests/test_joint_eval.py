@@ -114,9 +114,16 @@ def _metrics(runs: list[Any]) -> list[list[dict[str, float]]]:
     ]
 
 
-@pytest.mark.parametrize("eval_timing", ["after_update", "before_update"])
+@pytest.mark.parametrize(
+    ("eval_timing", "critic"),
+    [
+        ("after_update", "observation"),
+        ("before_update", "observation"),
+        ("after_update", "full"),  # a critic input of its own: w1 holds the actors alone
+    ],
+)
 def test_a_batch_evaluates_as_its_runs_alone(
-    eval_timing: str, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+    eval_timing: str, critic: str, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
     """A native CPU batch plays its runs' evaluations together: the same metrics rows as when
     each evaluation plays alone, at the same steps (start, every eval_every, the end)."""
