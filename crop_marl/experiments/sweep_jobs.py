@@ -164,8 +164,8 @@ def plan_jobs(
     order = {id(r): i for i, r in enumerate(runs)}
     for batch in batches:
         batch.sort(key=lambda r: order[id(r)])
-    jobs = sorted(singles + batches, key=lambda job: order[id(job[0])])
-    return sorted(jobs, key=job_order)  # stable: equal estimates keep the runs' order
+    # equal estimates keep the order of their first runs
+    return sorted(singles + batches, key=lambda job: (*job_order(job), order[id(job[0])]))
 
 
 def job_order(job: list[PlannedRun]) -> tuple[bool, int]:

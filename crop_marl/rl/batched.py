@@ -469,7 +469,7 @@ class BatchTrainer:
             for r in self.runs:
                 r.model.num_timesteps += n
             with self._evaluations_played_together("step"):
-                going = [s for s, r in enumerate(self.runs) if r.callback.on_step()]
+                going = {s for s, r in enumerate(self.runs) if r.callback.on_step()}
             for s, r in enumerate(self.runs):
                 if s not in going:
                     stopped.append(s)  # learn() returns at once: nothing of this step is kept

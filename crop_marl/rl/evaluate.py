@@ -278,7 +278,7 @@ def eval_cores(env_options: dict[str, Any], count: int) -> list[GridCore]:
     """``count`` cores of the env, kept between evaluations: a reset rebuilds all of a core's
     episode state, and building 100 of them is a cost every evaluation would pay again (bench key
     ``eval_seconds_per_evaluation.Mazes7``)."""
-    key = tuple((k, v if _hashable(v) else repr(v)) for k, v in sorted(env_options.items()))
+    key = options_key(env_options)
     cores = _CORES.pop(key, [])
     core_options = {k: v for k, v in env_options.items() if k != "render_mode"}
     cores += [GridCore(**core_options) for _ in range(count - len(cores))]
@@ -286,6 +286,12 @@ def eval_cores(env_options: dict[str, Any], count: int) -> list[GridCore]:
     while len(_CORES) > _CORES_KEPT:
         _CORES.pop(next(iter(_CORES)))
     return cores[:count]
+
+
+def options_key(env_options: dict[str, Any]) -> tuple[Any, ...]:
+    """An env's options as a hashable key (unhashable values by their repr): equal options,
+    equal keys."""
+    return tuple((k, v if _hashable(v) else repr(v)) for k, v in sorted(env_options.items()))
 
 
 def _hashable(value: Any) -> bool:

@@ -4,19 +4,20 @@ The runs of a batch (:mod:`crop_marl.rl.batched`) evaluate at the same steps, ea
 env and its evaluating envs (:class:`~crop_marl.rl.protocol.ProtocolEval`). One evaluation of one
 run on one env is a :class:`EvalJob`; :func:`play_jobs` plays any number of them side by side,
 the episodes of every job stepped as :class:`~crop_marl.rl.canvas.Canvases` (one per observation
-type) and the actors of all runs applied in one stacked pass per step, in numpy on the stack's
-parameters, where :func:`~crop_marl.rl.evaluate.run_episodes` makes one policy call per job and
-step (at 100 maze episodes per job, that call is most of an evaluation's cost).
+type) and the actors of all runs applied in one stacked torch pass per step, on a copy of the
+stack's parameters, where :func:`~crop_marl.rl.evaluate.run_episodes` makes one policy call per
+job and step (at 100 maze episodes per job, that call is most of an evaluation's cost).
 
 Each job is what ``run_episodes(policy, env_options, episodes, deterministic, seed)`` plays:
-episode ``e`` resets with ``seed + e``, the policy sees the job's observations in the same order
-(episodes going on, then those begun), and a sampled job draws from a torch generator of its own
-seeded with ``seed`` (``run_episodes`` seeds torch's global one the same way), one multinomial
-call per step over its rows. So the outcomes are ``run_episodes``'s up to rounding: numpy's BLAS
-sums the layer products in its own order, and a draw whose uniform lies within a few ulps of a
-cumulative probability can take the neighbouring action (tests/test_joint_eval.py). The batched
-trainer plays jobs this way where its rollouts use numpy too (``deterministic = "off"`` on the
-CPU); portable runs keep ``run_episodes``, whose bits do not depend on numpy's kernels.
+episode ``e`` resets with ``seed + e`` (starts memoised, since every evaluation replays them),
+the policy sees the job's observations in the same order (episodes going on, then those begun),
+and a sampled job draws from a torch generator of its own seeded with ``seed`` (``run_episodes``
+seeds torch's global one the same way) exactly what ``torch.multinomial`` would draw from it. So
+the outcomes are ``run_episodes``'s up to rounding: the stacked products and tanh (as the
+update computes it, 2σ(2x) − 1) differ from SB3's layers by float32 ulps, and a draw that close
+to a tie can take the neighbouring action (tests/test_joint_eval.py). The batched trainer plays
+jobs this way where its rollouts run in numpy (``deterministic = "off"`` on the CPU); portable
+runs keep ``run_episodes``, whose bits are SB3's layers'.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from ..gridworld.augment import Rad
 from ..gridworld.core import GridCore
 from ..gridworld.grid import GOAL, HOLE
 from .canvas import REWARD_ON, Canvases, arrays_fit
-from .evaluate import MAX_PARALLEL, EvalResult, eval_cores, start_episode
+from .evaluate import MAX_PARALLEL, EvalResult, eval_cores, options_key, start_episode
 from .stacked import tanh_into
 
 
@@ -102,7 +103,7 @@ def _tanh_with_ones(pre: torch.Tensor) -> torch.Tensor:
 def jobs_fit(jobs: list[EvalJob]) -> bool:
     """Whether :func:`play_jobs` can play ``jobs``: each env one agent with a deterministic
     observation or RAD (:func:`~crop_marl.rl.canvas.arrays_fit`)."""
-    return all(arrays_fit(eval_cores(job.env_options, 1)[0]) for job in jobs)
+    return all(arrays_fit(eval_cores(options, 1)[0]) for options, _, _ in _by_env(jobs))
 
 
 @dataclass
@@ -110,8 +111,8 @@ class _Job:
     """A job in progress: its copies (slots of its group's Canvases) and outcomes so far."""
 
     job: EvalJob
-    key: str  # its env options, as the start memo's key
-    slots: NDArray[np.int64]  # its copies in the group's Canvases
+    key: tuple[Any, ...]  # its env options, as the start memo's key
+    copies: int  # its copies in the group's Canvases (consecutive)
     generator: torch.Generator | None
     next_episode: int
     returns: NDArray[np.float64]
@@ -138,7 +139,8 @@ def play_jobs(actors: StackedActors, jobs: list[EvalJob]) -> list[EvalResult]:
             raise ValueError(f"job network {job.net} is not one of the {actors.S} actors")
     groups: dict[Any, list[int]] = {}  # observation type → its jobs: one Canvases each
     cores_of: dict[int, list[GridCore]] = {}
-    for options, indices in _by_env(jobs):
+    keys: dict[int, tuple[Any, ...]] = {}
+    for options, key, indices in _by_env(jobs):
         # one core per env serves all its copies: the copies' state lives in the Canvases, and
         # a core only resets (for a start not yet memoised) and describes the env
         core = eval_cores(options, 1)[0]
@@ -146,35 +148,43 @@ def play_jobs(actors: StackedActors, jobs: list[EvalJob]) -> list[EvalResult]:
             raise ValueError(f"env {options.get('env')!r} does not fit Canvases")
         for i in indices:
             cores_of[i] = [core] * min(jobs[i].episodes, MAX_PARALLEL)
+            keys[i] = key
         groups.setdefault(core.observation, []).extend(indices)
     results: dict[int, EvalResult] = {}
     for indices in groups.values():
         indices.sort()
-        played = _play_group(actors, [jobs[i] for i in indices], [cores_of[i] for i in indices])
+        played = _play_group(
+            actors,
+            [jobs[i] for i in indices],
+            [keys[i] for i in indices],
+            [cores_of[i] for i in indices],
+        )
         results.update(zip(indices, played, strict=True))
     return [results[i] for i in range(len(jobs))]
 
 
-def _by_env(jobs: list[EvalJob]) -> list[tuple[dict[str, Any], list[int]]]:
-    """The jobs' indices by env (equal options), in first-seen order."""
-    out: dict[str, tuple[dict[str, Any], list[int]]] = {}
+def _by_env(jobs: list[EvalJob]) -> list[tuple[dict[str, Any], tuple[Any, ...], list[int]]]:
+    """The jobs by env, in first-seen order: its options, their key
+    (:func:`~crop_marl.rl.evaluate.options_key`) and the indices of its jobs."""
+    out: dict[tuple[Any, ...], tuple[dict[str, Any], tuple[Any, ...], list[int]]] = {}
     for i, job in enumerate(jobs):
-        key = repr(sorted(job.env_options.items()))
-        out.setdefault(key, (job.env_options, []))[1].append(i)
+        key = options_key(job.env_options)
+        out.setdefault(key, (job.env_options, key, []))[2].append(i)
     return list(out.values())
 
 
 def _play_group(
-    actors: StackedActors, jobs: list[EvalJob], cores: list[list[GridCore]]
+    actors: StackedActors,
+    jobs: list[EvalJob],
+    keys: list[tuple[Any, ...]],
+    cores: list[list[GridCore]],
 ) -> list[EvalResult]:
-    """The jobs of one observation type, their copies in one Canvases."""
+    """The jobs of one observation type (their envs' option keys, their copies' cores), their
+    copies in one Canvases."""
     state: list[_Job] = []
     starts: list[_Start] = []
-    at = 0
-    for job, job_cores in zip(jobs, cores, strict=True):
-        key = repr(sorted(job.env_options.items()))
-        firsts = [_start_of(core, key, e, job.seed) for e, core in enumerate(job_cores)]
-        starts += firsts
+    for job, key, job_cores in zip(jobs, keys, cores, strict=True):
+        starts += [_start_of(core, key, e, job.seed) for e, core in enumerate(job_cores)]
         generator = None
         if not job.deterministic:
             generator = torch.Generator().manual_seed(job.seed)
@@ -183,7 +193,7 @@ def _play_group(
             _Job(
                 job,
                 key,
-                np.arange(at, at + len(job_cores)),
+                len(job_cores),
                 generator,
                 len(job_cores),
                 np.zeros((n, 1)),
@@ -192,7 +202,6 @@ def _play_group(
                 np.zeros(n, dtype=np.int64),
             )
         )
-        at += len(job_cores)
     all_cores = [core for job_cores in cores for core in job_cores]
     for core in {id(core): core for core in all_cores}.values():
         if not hasattr(core.world, "positions"):  # never reset: Canvases read a current state
@@ -200,9 +209,9 @@ def _play_group(
     grid = Canvases(all_cores, rngs=[start.rng() for start in starts])
     for k, start in enumerate(starts):
         grid.place(k, start.layout, start.cell)
-    job_of = np.concatenate([np.full(len(s.slots), j) for j, s in enumerate(state)])
+    job_of = np.concatenate([np.full(s.copies, j) for j, s in enumerate(state)])
     net_of_job = np.array([job.net for job in jobs], dtype=np.int64)
-    slot_episode = np.concatenate([np.arange(len(s.slots)) for s in state])
+    slot_episode = np.concatenate([np.arange(s.copies) for s in state])
     slot_return = np.zeros(len(all_cores))
     order = np.arange(len(all_cores))  # playing slots: job by job, each in its policy order
     batch = np.stack([start.obs for start in starts])
@@ -255,7 +264,7 @@ class _Start:
         return np.random.Generator(bits)
 
 
-def _start_of(core: GridCore, key: str, e: int, seed: int) -> _Start:
+def _start_of(core: GridCore, key: tuple[Any, ...], e: int, seed: int) -> _Start:
     """Episode ``e``'s start (``run_episodes``'s reset with ``seed + e``), memoised: every
     evaluation of a run replays the same starts, and a reset (a generator seeded, a layout and
     cell drawn, an observation) is a large share of a 100-episode evaluation's cost."""
@@ -273,15 +282,16 @@ def _start_of(core: GridCore, key: str, e: int, seed: int) -> _Start:
     return start
 
 
-_STARTS: dict[tuple[str, int], _Start] = {}
+_STARTS: dict[tuple[tuple[Any, ...], int], _Start] = {}
 _STARTS_KEPT = 200_000  # a batch's runs × their envs × 100 episodes, many times over
 
 
 def _actions(
     probs: NDArray[np.float32], jobs_now: NDArray[np.int64], state: list[_Job]
 ) -> NDArray[np.int64]:
-    """Greedy actions, or each sampled job's rows drawn by one multinomial call on its own
-    generator (``jobs_now``: the job of each row, rows grouped by job)."""
+    """Greedy actions, or each sampled job's rows drawn from its own generator as one
+    ``torch.multinomial(p, 1)`` call would draw them (``jobs_now``: the job of each row, rows
+    grouped by job)."""
     if all(s.generator is None for s in state):
         return probs.argmax(-1)
     # torch.multinomial(p, 1) is argmax(p / q) with q ~ Exp(1) drawn like p: the same draws
