@@ -47,9 +47,12 @@ def sb3_rollout(algo: type, seed: int = 0, n_envs: int = 2, env: str = "HoleyGri
     return model
 
 
-def stacked_from(models: list[Any]) -> StackedActorCritic:
+def stacked_from(models: list[Any], native_kernels: bool = False) -> StackedActorCritic:
     obs_dim = int(np.prod(models[0].observation_space.shape))
-    stack = StackedActorCritic(len(models), obs_dim, int(models[0].action_space.n), "cpu")
+    n_actions = int(models[0].action_space.n)
+    stack = StackedActorCritic(
+        len(models), obs_dim, n_actions, "cpu", native_kernels=native_kernels
+    )
     for s, model in enumerate(models):
         stack.load_sb3(s, model.policy)
     return stack
@@ -181,13 +184,16 @@ def test_gae_matches_sb3_buffer() -> None:
     ids=["sb3-defaults", "defaults-shortened", "partial-minibatch-entropy"],
 )
 @pytest.mark.parametrize("fused", [False, True], ids=["sb3-adam", "fused-adam"])
-def test_ppo_update_matches_sb3_train(hyper: dict[str, Any], fused: bool) -> None:
+@pytest.mark.parametrize("native_kernels", [False, True], ids=["portable", "native"])
+def test_ppo_update_matches_sb3_train(
+    hyper: dict[str, Any], fused: bool, native_kernels: bool
+) -> None:
     n_envs = hyper.get("n_envs", 2)
     kwargs = {k: v for k, v in hyper.items() if k != "n_envs"}
     # fast_torch's optimizer, as train() builds it (SB3's Adam through torch's fused kernel)
     model = sb3_rollout(PPO, n_envs=n_envs, **fast_torch_kwargs("ppo", fused, kwargs))
     assert model.policy.optimizer.defaults.get("fused") is (True if fused else None)
-    stack = stacked_from([model])
+    stack = stacked_from([model], native_kernels)
     before = [p.detach().clone() for p in model.policy.parameters()]
     data, _ = rollout_of([model], stack)
     optimizer = StackedAdam(stack, eps=model.policy.optimizer.defaults["eps"], betas=(0.9, 0.999))
@@ -294,9 +300,10 @@ def test_per_run_learning_rates() -> None:
     ],
     ids=["defaults", "entropy-normalized", "paper"],
 )
-def test_a2c_update_matches_sb3_train(hyper: dict[str, Any]) -> None:
+@pytest.mark.parametrize("native_kernels", [False, True], ids=["portable", "native"])
+def test_a2c_update_matches_sb3_train(hyper: dict[str, Any], native_kernels: bool) -> None:
     model = sb3_rollout(A2C, n_envs=4, **hyper)
-    stack = stacked_from([model])
+    stack = stacked_from([model], native_kernels)
     data, ours = rollout_of([model], stack)
     np.testing.assert_array_equal(ours["advantages"][:, 0], model.rollout_buffer.advantages)
     optimizer = StackedRMSprop(stack, alpha=0.99, eps=model.policy.optimizer.defaults["eps"])

@@ -310,8 +310,15 @@ class BatchTrainer:
         self.m = self.slots // self.P  # slots per network
         self.critic_dim = native.critic_dim or None
         n_actions = int(first.action_space.n)
+        # a portable run's update keeps the arithmetic its pinned bits were made with
+        portable = determinism.wants_portable(r.config for r in runs)
         self.stack = StackedActorCritic(
-            len(runs) * self.P, self.obs_dim, n_actions, device, self.critic_dim
+            len(runs) * self.P,
+            self.obs_dim,
+            n_actions,
+            device,
+            self.critic_dim,
+            native_kernels=not portable,
         )
         for s, r in enumerate(runs):
             for j, model in enumerate(r.models):

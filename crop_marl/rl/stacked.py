@@ -44,6 +44,16 @@ HIDDEN = 64
 """SB3's default ``net_arch`` for on-policy algorithms: ``dict(pi=[64, 64], vf=[64, 64])``."""
 
 
+def _constant(value: float) -> torch.Tensor:
+    """``value`` as a 0-dim float32 tensor: a Python number in a torch op is wrapped and cast
+    on every call (about 2 µs at these sizes), a tensor of the op's dtype is not; the results
+    are the same bits (the number is cast to float32 either way)."""
+    return torch.tensor(value, dtype=torch.float32)
+
+
+_ONE, _TWO, _CLIP_EPS = _constant(1.0), _constant(2.0), _constant(1e-6)
+
+
 class StackedActorCritic:
     """S parameter sets of SB3's ``MlpPolicy`` (see the module docstring for the layout).
 
@@ -56,6 +66,18 @@ class StackedActorCritic:
             of a critic input of its own (a centralised or asymmetric critic): the value nets'
             first layers are then ``w1v`` (S, C + 1, H) and ``w1`` is the policy nets' alone
             (S, D + 1, H); the passes take the critic's input beside the observation.
+        native_kernels: let the updates use faster kernels that round otherwise (see
+            :attr:`native_kernels`); False keeps the arithmetic whose bits
+            ``deterministic = "portable"`` pins.
+
+    Attributes:
+        native_kernels: whether :meth:`backward` takes tanh's derivative in torch's one
+            ``tanh_backward`` kernel (one pass, against a product and an ``addcmul``), the
+            updates' log-softmax runs along the heads' own (S, A, n) layout (one kernel, against
+            a logsumexp over a strided last dim) and RMSprop takes numpy's square root (a
+            vectorised instruction, where torch's CPU kernel is several times slower and slower
+            still on denormal averages). Each agrees with the portable path to a few float32
+            ulps, so a run's numbers are the same up to rounding, not the same bits.
 
     Parameters start at zero: load each run's from an SB3 policy with :meth:`load_sb3`.
     """
@@ -67,9 +89,11 @@ class StackedActorCritic:
         n_actions: int,
         device: str | torch.device,
         critic_dim: int | None = None,
+        native_kernels: bool = False,
     ):
         self.S, self.D, self.A, self.H = n_runs, obs_dim, n_actions, HIDDEN
         self.C = critic_dim
+        self.native_kernels = native_kernels
         self.device = torch.device(device)
         S, D, A, H = n_runs, obs_dim, n_actions, HIDDEN
         if critic_dim is None:
@@ -85,6 +109,11 @@ class StackedActorCritic:
         self.w1, self.w2, self.w3 = views["w1"], views["w2"], views["w3"]
         self.g1, self.g2, self.g3 = grads["w1"], grads["w2"], grads["w3"]
         self.w1v, self.g1v = views.get("w1v"), grads.get("w1v")
+        self._grad_blocks = self.run_blocks(self.grad)  # what every clip_grad_norm reads
+        # the weight views the passes read (views of theta, which is updated in place)
+        self._w3_T = self.w3.transpose(1, 2)
+        self._w3_tanh_T = self.w3[:, : self.H].transpose(1, 2)
+        self._w2_tanh_T = self.w2[:, : self.H].transpose(1, 2)
         self._buffers: dict[int, dict[str, torch.Tensor]] = {}
 
     def _named_views(self, flat: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -204,7 +233,9 @@ class StackedActorCritic:
 
     def select(self, keep: list[int]) -> StackedActorCritic:
         """A new stack of the runs ``keep`` (in that order), parameters copied."""
-        out = StackedActorCritic(len(keep), self.D, self.A, self.device, self.C)
+        out = StackedActorCritic(
+            len(keep), self.D, self.A, self.device, self.C, self.native_kernels
+        )
         index = torch.as_tensor(keep, device=self.device)
         for dst, src in zip(out.run_blocks(out.theta), self.run_blocks(self.theta), strict=True):
             dst.copy_(src.index_select(1, index))
@@ -213,7 +244,8 @@ class StackedActorCritic:
     # -- forward passes ------------------------------------------------------------------------
 
     def _scratch(self, n: int) -> dict[str, torch.Tensor]:
-        """Work buffers for batches of ``n`` samples per run (kept: shapes repeat every step)."""
+        """Work buffers for batches of ``n`` samples per run, and the views the passes read and
+        write them through (kept: shapes repeat every step, and a view costs a torch call)."""
         bufs = self._buffers.get(n)
         if bufs is None:
             S, H, A, dev = self.S, self.H, self.A, self.device
@@ -222,11 +254,38 @@ class StackedActorCritic:
             with torch.inference_mode(False):
                 h1 = torch.ones(2, S, n, H + 1, device=dev)  # last column: the constant 1 (bias)
                 h2 = torch.ones(2 * S, n, H + 1, device=dev)
+                pre1 = torch.empty(S, n, 2 * H, device=dev)  # both nets' first layers at once
+                heads = torch.empty(2 * S, A, n, device=dev)  # the heads' product, transposed
+                dout = torch.zeros(2 * S, n, A, device=dev)
+                dpre1 = torch.empty(S, n, 2, H, device=dev)
+                dh1 = torch.empty(2 * S, n, H, device=dev)
                 bufs = {
                     "h1": h1,
+                    "h1_tanh": h1[..., :H],
+                    "h1_nets": h1.view(2 * S, n, H + 1),
+                    "h1_nets_T": h1.view(2 * S, n, H + 1).transpose(1, 2),
                     "h2": h2,
-                    "dout": torch.zeros(2 * S, n, A, device=dev),
-                    "dpre1": torch.empty(S, n, 2, H, device=dev),
+                    "h2_tanh": h2[..., :H],
+                    "h2_T": h2.transpose(1, 2),
+                    "pre1": pre1,
+                    # tanh writes each net's half into its own slab of h1: (S, n, 2, H) → (2, S,
+                    # n, H)
+                    "pre1_nets": pre1.view(S, n, 2, H).permute(2, 0, 1, 3),
+                    "pre2": torch.empty(2 * S, n, H, device=dev),
+                    "heads": heads,
+                    "logits": heads[:S].transpose(1, 2),
+                    "values": heads[S:, 0],
+                    "dout": dout,
+                    "dout_logits": dout[:S],
+                    "dout_values": dout[S:, :, 0],
+                    "dout_T": dout.transpose(1, 2),
+                    "g3_T": torch.empty(2 * S, A, H + 1, device=dev),
+                    "dh2": torch.empty(2 * S, n, H, device=dev),
+                    "dh1": dh1,
+                    "dh1_nets": dh1.view(2, S, n, H),
+                    "dpre1": dpre1,
+                    "dpre1_nets": dpre1.permute(2, 0, 1, 3),
+                    "dpre1_flat": dpre1.view(S, n, 2 * H),
                 }
             self._buffers[n] = bufs
         return bufs
@@ -252,23 +311,20 @@ class StackedActorCritic:
             logits (S, n, A) and values (S, n), views of work buffers that the next forward pass
             of the same ``n`` overwrites.
         """
-        S, H = self.S, self.H
-        n = x.shape[1]
-        bufs = self._scratch(n)
-        h1, h2 = bufs["h1"], bufs["h2"]
+        bufs = self._scratch(x.shape[1])
+        h1_tanh = bufs["h1_tanh"]
         if self.C is None:
-            pre1 = torch.bmm(x, self.w1)  # (S, n, 2H): both nets' first layers at once
-            # tanh writes each net's half into its own slab of h1: (S, n, 2, H) → (2, S, n, H)
-            tanh_into(pre1.view(S, n, 2, H).permute(2, 0, 1, 3), out=h1[..., :H])
+            torch.bmm(x, self.w1, out=bufs["pre1"])
+            tanh_into(bufs["pre1_nets"], out=h1_tanh)
         else:
             assert self.w1v is not None
-            tanh_into(torch.bmm(x, self.w1), out=h1[0, ..., :H])
-            tanh_into(torch.bmm(self._critic_input(x, critic_x), self.w1v), out=h1[1, ..., :H])
-        tanh_into(torch.bmm(h1.view(2 * S, n, H + 1), self.w2), out=h2[..., :H])
+            tanh_into(torch.bmm(x, self.w1), out=h1_tanh[0])
+            tanh_into(torch.bmm(self._critic_input(x, critic_x), self.w1v), out=h1_tanh[1])
+        tanh_into(torch.bmm(bufs["h1_nets"], self.w2, out=bufs["pre2"]), out=bufs["h2_tanh"])
         # the heads' product transposed, (2S, A, n): with A columns MKL is several times slower
         # than with A rows (bench: 95 → 34 µs at 8 runs × 64)
-        out = torch.bmm(self.w3.transpose(1, 2), h2.transpose(1, 2)).transpose(1, 2)
-        return out[:S], out[S:, :, 0]
+        torch.bmm(self._w3_T, bufs["h2_T"], out=bufs["heads"])
+        return bufs["logits"], bufs["values"]
 
     def backward(
         self,
@@ -286,27 +342,42 @@ class StackedActorCritic:
             dvalues: (S, n).
             critic_x: (S, n, C + 1) the forward pass's critic input (with a ``critic_dim``).
         """
-        S, H = self.S, self.H
-        n = x.shape[1]
-        bufs = self._scratch(n)
-        h1, h2, dout, dpre1 = bufs["h1"], bufs["h2"], bufs["dout"], bufs["dpre1"]
-        dout[:S].copy_(dlogits)
-        dout[S:, :, 0].copy_(dvalues)
-        self.g3.copy_(torch.bmm(dout.transpose(1, 2), h2).transpose(1, 2))  # as in forward
-        dh = torch.bmm(dout, self.w3[:, :H].transpose(1, 2))
-        t2 = h2[..., :H]
-        dh = torch.addcmul(dh, dh * t2, t2, value=-1)  # tanh' = 1 - tanh²
-        torch.bmm(h1.view(2 * S, n, H + 1).transpose(1, 2), dh, out=self.g2)
-        dh = torch.bmm(dh, self.w2[:, :H].transpose(1, 2)).view(2, S, n, H)
-        t1 = h1[..., :H]
+        bufs = self._scratch(x.shape[1])
+        bufs["dout_logits"].copy_(dlogits)
+        bufs["dout_values"].copy_(dvalues)
+        # g3 through its transpose, as in forward
+        self.g3.copy_(torch.bmm(bufs["dout_T"], bufs["h2"], out=bufs["g3_T"]).transpose(1, 2))
+        dh = torch.bmm(bufs["dout"], self._w3_tanh_T, out=bufs["dh2"])
+        self._through_tanh(dh, bufs["h2_tanh"], out=dh)
+        torch.bmm(bufs["h1_nets_T"], dh, out=self.g2)
+        torch.bmm(dh, self._w2_tanh_T, out=bufs["dh1"])
+        dh, t1 = bufs["dh1_nets"], bufs["h1_tanh"]
         if self.C is None:
-            torch.addcmul(dh, dh * t1, t1, value=-1, out=dpre1.permute(2, 0, 1, 3))
-            torch.bmm(x.transpose(1, 2), dpre1.view(S, n, 2 * H), out=self.g1)
+            self._through_tanh(dh, t1, out=bufs["dpre1_nets"])
+            torch.bmm(x.transpose(1, 2), bufs["dpre1_flat"], out=self.g1)
             return
         assert self.g1v is not None
-        dpre = torch.addcmul(dh, dh * t1, t1, value=-1)  # (2, S, n, H)
+        dpre = self._through_tanh(dh, t1)  # (2, S, n, H)
         torch.bmm(x.transpose(1, 2), dpre[0], out=self.g1)
         torch.bmm(self._critic_input(x, critic_x).transpose(1, 2), dpre[1], out=self.g1v)
+
+    def _through_tanh(
+        self, grad: torch.Tensor, t: torch.Tensor, out: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``grad · (1 − t²)``: a gradient w.r.t. tanh's output ``t`` taken back to its input."""
+        if self.native_kernels:
+            if out is None:
+                return torch.ops.aten.tanh_backward(grad, t)
+            return torch.ops.aten.tanh_backward.grad_input(grad, t, grad_input=out)
+        return torch.addcmul(grad, grad * t, t, value=-1, out=out)
+
+    def log_softmax(self, logits: torch.Tensor) -> torch.Tensor:
+        """(S, n, A) log-probabilities of :meth:`forward`'s logits (a view of the heads'
+        (S, A, n) product: with native kernels the softmax runs along that layout's dim 1)."""
+        if self.native_kernels:
+            return torch.log_softmax(logits.transpose(1, 2), 1).transpose(1, 2)
+        # log-softmax through logsumexp: the same values, faster over 4 actions
+        return logits - torch.logsumexp(logits, -1, keepdim=True)
 
     def values_of(self, runs: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """Values of single inputs, each under its own run's value net.
@@ -335,13 +406,13 @@ class StackedActorCritic:
         """Scale each run's gradient to norm at most ``max_norm`` (S,), as
         ``torch.nn.utils.clip_grad_norm_`` does per model; returns the norms before (S,)."""
         squares = None
-        for block in self.run_blocks(self.grad):
+        for block in self._grad_blocks:
             part = (block * block).sum((0, 2))
             squares = part if squares is None else squares + part
         norms = squares.sqrt()
-        coef = (max_norm / (norms + 1e-6)).clamp_(max=1.0)
-        for block in self.run_blocks(self.grad):
-            block.mul_(coef.view(1, -1, 1))
+        coef = (max_norm / (norms + _CLIP_EPS)).clamp_(max=_ONE).view(1, -1, 1)
+        for block in self._grad_blocks:
+            block.mul_(coef)
         return norms
 
 
@@ -359,8 +430,8 @@ def tanh_into(x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     """tanh(x) into ``out`` as 2·σ(2x) − 1, ``x`` a temporary (scaled in place): torch's CPU
     tanh costs about twice its sigmoid at these sizes; the two agree to a few float32 ulps of 1
     (|Δ| ≤ 2.4e-7)."""
-    torch.sigmoid(x.mul_(2), out=out)
-    return out.mul_(2).sub_(1)
+    torch.sigmoid(x.mul_(_TWO), out=out)
+    return out.mul_(_TWO).sub_(_ONE)
 
 
 def with_ones(x: torch.Tensor) -> torch.Tensor:
@@ -406,7 +477,7 @@ class StackedAdam:
         """One Adam step with learning rates ``lr`` (S,)."""
         model = self.model
         self.step_count += 1
-        self._step.add_(1)
+        self._step.add_(_ONE)
         beta1, beta2 = self.betas
         if np.all(lr == lr[0]):
             # torch's fused kernel (what fast_torch gives SB3): one call for all runs' parameters
@@ -470,7 +541,10 @@ class StackedRMSprop:
         self.step_count += 1
         grad = model.grad
         self.square_avg.mul_(self.alpha).addcmul_(grad, grad, value=1 - self.alpha)
-        avg = self.square_avg.sqrt().add_(self.eps)
+        if model.native_kernels and model.device.type == "cpu":
+            avg = torch.from_numpy(np.sqrt(self.square_avg.numpy())).add_(self.eps)
+        else:
+            avg = self.square_avg.sqrt().add_(self.eps)
         if np.all(lr == lr[0]):
             model.theta.addcdiv_(grad, avg, value=-float(lr[0]))
         else:
@@ -683,6 +757,11 @@ def ppo_update(
     shape = (settings.n_epochs, len(batches), S, size)
     logs = [torch.zeros(shape, device=device) for _ in range(5)]
     A = model.A
+    # per minibatch size (the last may be shorter): the value loss's and the policy loss's
+    # gradient factors, and the entropy's
+    factors = {
+        n: (vf2 / n, _constant(-1.0 / n), ent / n) for n in {b.stop - b.start for b in batches}
+    }
     for epoch in range(settings.n_epochs):
         perm = torch.as_tensor(permutations[epoch], device=device)
         rows = (perm + offsets).view(-1)
@@ -698,51 +777,53 @@ def ppo_update(
         if settings.normalize_advantage:
             adv = _normalized(adv, batches)
         adv = adv[..., None]
-        for k, mb in enumerate(batches):
-            n = mb.stop - mb.start
-            x = obs[:, mb]
-            xc = None if critic_obs is None else critic_obs[:, mb]
+        # every minibatch's views at once (split's chunks are _minibatches' slices)
+        chunks = [t.split(size, 1) for t in (obs, actions, onehot, old_log_prob, returns, adv)]
+        critic_chunks = [None] * len(batches) if critic_obs is None else critic_obs.split(size, 1)
+        epoch_logs = [log[epoch] for log in logs]
+        for k, (x, act, hot, old, ret, a) in enumerate(zip(*chunks, strict=True)):
+            n = x.shape[1]
+            vf_factor, pg_factor, ent_factor = factors[n]
+            xc = critic_chunks[k]
             logits, values = model.forward(x, xc)
-            # log-softmax through logsumexp: the same values, faster over 4 actions
-            log_softmax = logits - torch.logsumexp(logits, -1, keepdim=True)
+            log_softmax = model.log_softmax(logits)
             probs = log_softmax.exp()
-            log_ratio = torch.gather(log_softmax, 2, actions[:, mb]) - old_log_prob[:, mb]
+            log_ratio = torch.gather(log_softmax, 2, act) - old
             ratio = log_ratio.exp()
-            a = adv[:, mb]
-            clipped = torch.minimum(torch.maximum(ratio, lo), hi)
+            clipped = torch.clamp(ratio, lo, hi)
             surrogate, surrogate_clipped = ratio * a, clipped * a
             # the loss is −mean(min(surrogate, surrogate_clipped)); where the unclipped one is the
             # minimum the gradient flows through the ratio (torch.min splits a tie in halves,
             # which add up to the same), elsewhere the clipped term is constant
             grad_log_prob = torch.where(surrogate <= surrogate_clipped, surrogate, zero)
-            grad_log_prob.mul_(-1.0 / n)
-            dlogits = (onehot[:, mb] - probs).mul_(grad_log_prob)
-            value_error = values - returns[:, mb]
-            dvalues = value_error * (vf2 / n)
+            grad_log_prob.mul_(pg_factor)
+            dlogits = (hot - probs).mul_(grad_log_prob)
+            value_error = values - ret
+            dvalues = value_error * vf_factor
             neg_entropy = (probs * log_softmax).sum(-1, keepdim=True)
             if with_entropy:
                 # d(−mean entropy)/dlogits = p·(log p + H)/n with H = −Σ p log p
-                dlogits += probs * (log_softmax - neg_entropy) * (ent / n)
+                dlogits += probs * (log_softmax - neg_entropy) * ent_factor
             model.backward(x, dlogits, dvalues, xc)
             model.clip_grad_norm(max_norm)
             optimizer.step(settings.lr)
             if n == size:
-                out = [log[epoch, k] for log in logs]
+                out = [log[k] for log in epoch_logs]
                 torch.minimum(surrogate, surrogate_clipped, out=out[0].view(S, n, 1))
                 torch.mul(value_error, value_error, out=out[1])
                 out[2].copy_(neg_entropy.view(S, n))
                 out[3].view(S, n, 1).copy_(ratio != clipped)
-                torch.sub(ratio - 1, log_ratio, out=out[4].view(S, n, 1))
+                torch.sub(ratio - _ONE, log_ratio, out=out[4].view(S, n, 1))
             else:  # a last, shorter minibatch: its means, spread over a row
                 parts = (
                     torch.minimum(surrogate, surrogate_clipped),
                     value_error * value_error,
                     neg_entropy,
                     (ratio != clipped).float(),
-                    (ratio - 1) - log_ratio,
+                    (ratio - _ONE) - log_ratio,
                 )
-                for log, part in zip(logs, parts, strict=True):
-                    log[epoch, k] = part.reshape(S, n).mean(1, keepdim=True)
+                for log, part in zip(epoch_logs, parts, strict=True):
+                    log[k] = part.reshape(S, n).mean(1, keepdim=True)
     # (figure, epoch, minibatch, run)
     host = np.stack([log.mean(-1).cpu().numpy() for log in logs]).astype(np.float64)
     last = host[:, -1, -1]  # SB3 logs the last minibatch's total loss
@@ -790,7 +871,7 @@ def a2c_update(
     if settings.normalize_advantage:
         adv = (adv - adv.mean(1, keepdim=True)) / (adv.std(1, keepdim=True) + 1e-8)
     logits, values = model.forward(data.obs, data.critic_obs)
-    log_softmax = torch.log_softmax(logits, -1)
+    log_softmax = model.log_softmax(logits) if model.native_kernels else logits.log_softmax(-1)
     probs = log_softmax.exp()
     log_prob = torch.gather(log_softmax, 2, data.actions[..., None])
     onehot = torch.zeros_like(probs).scatter_(2, data.actions[..., None], 1.0)
