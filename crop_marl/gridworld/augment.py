@@ -82,37 +82,64 @@ def _augment(full_obs: NDArray[Any], rng: np.random.Generator, plan: tuple) -> N
     return out
 
 
+def draws(rngs: Sequence[np.random.Generator]) -> NDArray[np.float64]:
+    """(n, 8) the eight uniform draws of one augmentation from each of ``rngs``, in order (what
+    :func:`_augment` draws from each)."""
+    if not rngs:
+        return np.empty((0, 8))
+    return np.concatenate([rng.random(8) for rng in rngs]).reshape(len(rngs), 8)
+
+
 def augment_batch(
     full_obs: NDArray[Any], rngs: Sequence[np.random.Generator], plan: tuple
 ) -> NDArray[np.int8]:
     """:func:`_augment` of every grid of ``full_obs`` (n, rows, cols), grid k drawing from
     ``rngs[k]``: the same eight draws per grid, in order, as n calls of it, so the same bits
-    (tests/test_augment.py). The crops are one flat gather and scatter for all grids and the
-    cutouts one mask: the batched trainer's rollouts and evaluations augment every env copy of a
-    step at once."""
+    (tests/test_augment.py). The batched trainer's rollouts augment every env copy of a step at
+    once."""
+    return augment_drawn(full_obs, draws(rngs), plan)
+
+
+def augment_drawn(full_obs: NDArray[Any], u: NDArray[np.float64], plan: tuple) -> NDArray[np.int8]:
+    """:func:`augment_batch` with the draws given: ``u`` (n, 8), grid k's eight uniforms in the
+    order :func:`_augment` draws them (an evaluation knows an episode's draws in advance). The
+    crops are one flat gather and scatter for all grids, the cutouts one mask."""
     n, rows, cols = full_obs.shape
     ch, cw, h0, hn, w0, wn, blank = plan
-    u = np.array([rng.random(8) for rng in rngs]).reshape(n, 8)  # float64, as rng.random(8)
-    # int() of a non-negative float64 is its floor, as astype(int64) is
-    free_rows, free_cols = rows - ch + 1, cols - cw + 1
-    cells = rows * cols
-    window = (np.arange(ch)[:, None] * cols + np.arange(cw)).reshape(-1)  # a crop's flat cells
-    grid = np.arange(n)[:, None] * cells
-    src = (u[:, 0] * free_rows).astype(np.int64) * cols + (u[:, 1] * free_cols).astype(np.int64)
-    dst = (u[:, 2] * free_rows).astype(np.int64) * cols + (u[:, 3] * free_cols).astype(np.int64)
+    window, scales = _flat_plan(rows, cols, ch, cw, hn, wn)
+    # int() of a non-negative float64 is its floor, as astype(int64) is; the products are
+    # _augment's, column by column
+    at = (u[:, :6] * scales).astype(np.int64)  # crop row, col; paste row, col; cut h, w offsets
+    cells = np.arange(n)[:, None] * (rows * cols) + window  # (n, ch·cw) each grid's crop window
     out = np.broadcast_to(blank, (n, rows, cols)).copy()
-    out.reshape(-1)[grid + dst[:, None] + window] = full_obs.reshape(-1)[
-        grid + src[:, None] + window
+    flat = out.reshape(-1)
+    flat[cells + (at[:, 2] * cols + at[:, 3])[:, None]] = full_obs.reshape(-1)[
+        cells + (at[:, 0] * cols + at[:, 1])[:, None]
     ]
-    h = h0 + (u[:, 4] * hn).astype(np.int64)
-    w = w0 + (u[:, 5] * wn).astype(np.int64)
+    h, w = h0 + at[:, 4], w0 + at[:, 5]
     y = (u[:, 6] * (rows - h + 1)).astype(np.int64)
     x = (u[:, 7] * (cols - w + 1)).astype(np.int64)
-    r, c = np.arange(rows), np.arange(cols)
+    r, c = _ROWS[:rows], _ROWS[:cols]
     in_rows = (r >= y[:, None]) & (r < (y + h)[:, None])  # (n, rows)
     in_cols = (c >= x[:, None]) & (c < (x + w)[:, None])  # (n, cols)
-    out[in_rows[:, :, None] & in_cols[:, None, :]] = FILL  # a side of 0 cuts nothing
+    np.putmask(out, in_rows[:, :, None] & in_cols[:, None, :], FILL)  # a side of 0 cuts nothing
     return out
+
+
+_ROWS = np.arange(256)
+
+
+@lru_cache(maxsize=256)
+def _flat_plan(
+    rows: int, cols: int, ch: int, cw: int, hn: int, wn: int
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """A (ch, cw) crop's flat cells in a (rows, cols) grid, and the factors of the first six
+    draws (crop row and col, paste row and col, cutout height and width, with hn and wn the
+    numbers of cutout sizes)."""
+    window = (np.arange(ch)[:, None] * cols + np.arange(cw)).reshape(-1)
+    free_rows, free_cols = rows - ch + 1, cols - cw + 1
+    scales = np.array([free_rows, free_cols, free_rows, free_cols, hn, wn], dtype=np.float64)
+    return window, scales
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..gridworld.augment import Rad, augment_batch
+from ..gridworld.augment import Rad, augment_drawn, draws
 from ..gridworld.core import GridCore
 from ..gridworld.crop import Action, Full, Radius
 from ..gridworld.grid import (
@@ -84,6 +84,10 @@ class Canvases:
         rngs: for each copy, the generator its RAD augmentations draw from (what its env's
             observation would draw from); needed for RAD only, and kept up to date by the caller
             when a copy's episode changes generator (:attr:`rngs`).
+        draws: instead of ``rngs``, for each RAD copy its episode's draws known in advance:
+            a (max_steps, 8) float64 table whose row t − 1 is what the copy's generator gives
+            the observation after step t (an evaluation replays the same episodes, so it can
+            draw them once); replaced with :meth:`set_draws` when a copy starts an episode.
 
     Attributes:
         cores: the copies' cores, in copy order (C of them).
@@ -101,6 +105,7 @@ class Canvases:
         cores: Sequence[GridCore],
         memo_of: Sequence[int] | None = None,
         rngs: Sequence[np.random.Generator] | None = None,
+        draws: Sequence[NDArray[np.float64]] | None = None,
     ):
         if not copies_fit(cores):
             raise ValueError(
@@ -115,9 +120,15 @@ class Canvases:
         shapes = {layout.shape for core in distinct for layout in core.layouts}
         rows, cols = max(s[0] for s in shapes), max(s[1] for s in shapes)
         self.mode, cells, m = _obs_plan(obs_type, shapes)
+        self._draws: NDArray[np.float64] | None = None
         if self.mode == "rad":
-            if rngs is None or len(rngs) != C:
-                raise ValueError(f"RAD copies need one generator each: {C} copies, rngs={rngs!r}")
+            if draws is not None and len(draws) == C:
+                self._draws = np.stack(draws)
+            elif rngs is None or len(rngs) != C:
+                raise ValueError(
+                    f"RAD copies need one generator or draws table each: {C} copies, "
+                    f"rngs={rngs!r}, draws of {None if draws is None else len(draws)}"
+                )
             assert isinstance(obs_type, Rad)
             self._rad_plan = obs_type.plan(next(iter(shapes)))
         self.rngs: list[Any] = list(rngs) if rngs is not None else [None] * C
@@ -163,6 +174,11 @@ class Canvases:
             self._layouts[k] = layout
         self.pos[k] = self.flat_cell(start)
         self.t[k] = 0
+
+    def set_draws(self, k: int, table: NDArray[np.float64]) -> None:
+        """Copy ``k``'s RAD draws for its new episode (see the ``draws`` argument)."""
+        assert self._draws is not None, "these copies draw from generators (rngs)"
+        self._draws[k] = table
 
     def move(
         self, actions: NDArray[Any], copies: NDArray[np.intp] | None = None
@@ -214,8 +230,16 @@ class Canvases:
             out = out.reshape(n, *self.obs_shape)
             if self.mode == "full":
                 return out
+            if self._draws is not None:
+                which = np.arange(self.C) if copies is None else copies
+                steps = self.t[which]
+                if np.any(steps == 0):
+                    raise ValueError(
+                        "a draws table holds the observations after steps, not a reset's"
+                    )
+                return augment_drawn(out, self._draws[which, steps - 1], self._rad_plan)
             rngs = self.rngs if copies is None else [self.rngs[k] for k in copies.tolist()]
-            return augment_batch(out, rngs, self._rad_plan)
+            return augment_drawn(out, draws(rngs), self._rad_plan)
         out = np.empty((n, *self.obs_shape), dtype=self.dtype)
         for i, k in enumerate(range(self.C) if copies is None else copies.tolist()):
             out[i] = self._memo_observe(k)
@@ -244,6 +268,8 @@ class Canvases:
         self._layouts = [self._layouts[k] for k in idx]
         self._memo_of = [self._memo_of[k] for k in idx]
         self.rngs = [self.rngs[k] for k in idx]
+        if self._draws is not None:
+            self._draws = self._draws[copies]
         self.canvas = np.ascontiguousarray(self.canvas[copies])
         self.flat = self.canvas.reshape(-1)
         self.C = len(idx)
