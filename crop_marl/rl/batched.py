@@ -325,6 +325,11 @@ class BatchTrainer:
                 seed = _agent_seed(r.config.seed, 1000 + j)  # a critic's own first layer
                 self.stack.load_sb3(s * self.P + j, model.policy, seed=seed)
         self.optimizer = _optimizer_for(self.stack, first.policy.optimizer)
+        # rollouts in numpy: on the CPU, unless portable (whose bits must not depend on numpy's
+        # CPU-dispatched kernels) or asked otherwise; the same for the whole batch
+        self._numpy = rollout_forward == "numpy" and device.type == "cpu" and not portable
+        self._policy: RolloutPolicy | None = None  # the numpy rollout step of self.stack
+        self._may_evaluate_now = True  # whether a run's evaluator may run within this rollout
         self.seconds = {"collect": 0.0, "update": 0.0}  # CPU time of rollouts and updates
         # per run (dim 0), set by train(): the last observations (S, slots, *obs_shape), whether
         # they start an episode (S, slots), the last step's dones (S, slots)
@@ -426,9 +431,11 @@ class BatchTrainer:
     def _collect(self) -> Rollout | None:
         """One rollout of ``n_steps`` for every run (SB3's ``collect_rollouts``); None when every
         run's callback stopped it."""
+        self._may_evaluate_now = False
         for s, r in enumerate(self.runs):
             if _may_evaluate(r, self.n_steps * self.slots):
                 self._store(s)  # the callback reads the current policy
+                self._may_evaluate_now = True
         with self._evaluations_played_together("rollout_start"):
             for r in self.runs:
                 r.callback.on_rollout_start()
@@ -516,7 +523,9 @@ class BatchTrainer:
         machine's anyway) and each run has one network; anything not played then (an env that
         does not fit, a hook that did not evaluate after all) plays or is dropped as before."""
         given: list[ProtocolEval] = []
-        due = runs_due(self.runs, hook, runs) if self.P == 1 and self._numpy_rollouts() else []
+        due: list[int] = []
+        if self.P == 1 and self._numpy and (hook != "step" or self._may_evaluate_now):
+            due = runs_due(self.runs, hook, runs)
         evaluators = [ev for s in due if (ev := self.runs[s].evaluator) is not None]
         jobs = [
             EvalJob(s, t.options, t.episodes, t.deterministic, ev.seed)
@@ -536,17 +545,14 @@ class BatchTrainer:
             for ev in given:
                 ev.played = None
 
-    def _numpy_rollouts(self) -> bool:
-        """Whether rollouts take the numpy pass: on the CPU, unless ``deterministic =
-        "portable"`` (whose bits must not depend on numpy's CPU-dispatched kernels) or
-        ``rollout_forward="torch"`` says otherwise."""
-        portable = determinism.wants_portable(r.config for r in self.runs)
-        return self.rollout_forward == "numpy" and self.device.type == "cpu" and not portable
-
     def _rollout_policy(self) -> RolloutPolicy | None:
-        """The numpy rollout step for the current stack; None: the torch path (on CUDA, for
-        portable runs, or asked for)."""
-        return RolloutPolicy(self.stack, self.m) if self._numpy_rollouts() else None
+        """The numpy rollout step for the current stack (kept while the stack is: it reads the
+        parameters in place); None: the torch path (on CUDA, for portable runs, or asked for)."""
+        if not self._numpy:
+            return None
+        if self._policy is None or self._policy.stack is not self.stack:
+            self._policy = RolloutPolicy(self.stack, self.m)
+        return self._policy
 
     def _bootstrap(self, rewards: NDArray[np.float32], items: list[tuple[int, int, Any]]) -> None:
         """SB3's timeout bootstrap: ``reward += γ · V(terminal observation)`` where the step

@@ -36,6 +36,7 @@ class RolloutPolicy:
         if stack.device.type != "cpu":
             raise ValueError(f"RolloutPolicy needs a CPU stack, got device {stack.device}")
         S, H, A = stack.S, stack.H, stack.A
+        self.stack = stack
         self.S, self.H, self.A, self.n = S, H, A, n
         self.w1, self.w2, self.w3 = (w.detach().numpy() for w in (stack.w1, stack.w2, stack.w3))
         # the value nets' own first layer (S, C + 1, H) when the critic reads an input of its own

@@ -51,7 +51,7 @@ def _constant(value: float) -> torch.Tensor:
     return torch.tensor(value, dtype=torch.float32)
 
 
-_ONE, _TWO, _CLIP_EPS = _constant(1.0), _constant(2.0), _constant(1e-6)
+_ONE, _TWO, _MINUS_ONE, _CLIP_EPS = (_constant(v) for v in (1.0, 2.0, -1.0, 1e-6))
 
 
 class StackedActorCritic:
@@ -313,14 +313,19 @@ class StackedActorCritic:
         """
         bufs = self._scratch(x.shape[1])
         h1_tanh = bufs["h1_tanh"]
+        # the products doubled in the GEMM (alpha = 2: exact, the bits of a product times 2),
+        # tanh as 2σ(2x) − 1 (tanh_into)
         if self.C is None:
-            torch.bmm(x, self.w1, out=bufs["pre1"])
-            tanh_into(bufs["pre1_nets"], out=h1_tanh)
+            pre1 = bufs["pre1"]
+            torch.baddbmm(pre1, x, self.w1, beta=0, alpha=2, out=pre1)
+            tanh_of_doubled(bufs["pre1_nets"], out=h1_tanh)
         else:
             assert self.w1v is not None
             tanh_into(torch.bmm(x, self.w1), out=h1_tanh[0])
             tanh_into(torch.bmm(self._critic_input(x, critic_x), self.w1v), out=h1_tanh[1])
-        tanh_into(torch.bmm(bufs["h1_nets"], self.w2, out=bufs["pre2"]), out=bufs["h2_tanh"])
+        pre2 = bufs["pre2"]
+        torch.baddbmm(pre2, bufs["h1_nets"], self.w2, beta=0, alpha=2, out=pre2)
+        tanh_of_doubled(pre2, out=bufs["h2_tanh"])
         # the heads' product transposed, (2S, A, n): with A columns MKL is several times slower
         # than with A rows (bench: 95 → 34 µs at 8 runs × 64)
         torch.bmm(self._w3_T, bufs["h2_T"], out=bufs["heads"])
@@ -430,8 +435,15 @@ def tanh_into(x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     """tanh(x) into ``out`` as 2·σ(2x) − 1, ``x`` a temporary (scaled in place): torch's CPU
     tanh costs about twice its sigmoid at these sizes; the two agree to a few float32 ulps of 1
     (|Δ| ≤ 2.4e-7)."""
-    torch.sigmoid(x.mul_(_TWO), out=out)
-    return out.mul_(_TWO).sub_(_ONE)
+    return tanh_of_doubled(x.mul_(_TWO), out)
+
+
+def tanh_of_doubled(x2: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """tanh(x) into ``out`` from ``x2`` = 2x: 2·σ(x2) − 1 (see :func:`tanh_into`)."""
+    torch.sigmoid(x2, out=out)
+    # −1 + 2·σ in one pass: the product by 2 is exact, so one rounding either way (the bits of
+    # out.mul_(2).sub_(1))
+    return torch.add(_MINUS_ONE, out, alpha=2, out=out)
 
 
 def with_ones(x: torch.Tensor) -> torch.Tensor:
