@@ -163,3 +163,14 @@ def test_rollout_policy_matches_the_stack(critic_dim: int | None) -> None:
 def test_bad_rollout_forward() -> None:
     with pytest.raises(ValueError, match="rollout_forward must be one of"):
         BatchTrainer(_runs("HoleyGrid", "radius", range(1)), torch.device("cpu"), "jax")
+
+
+@pytest.mark.parametrize("deterministic", ["off", "portable"])
+def test_portable_batches_keep_the_portable_arithmetic(deterministic: str) -> None:
+    """A portable batch's update and rollouts keep the arithmetic its pinned digests were made
+    with (torch's rollout pass, no native kernels); a batch at "off" takes the faster ones."""
+    runs = _runs("HoleyGrid", "radius", range(2), deterministic=deterministic)
+    trainer = BatchTrainer(runs, torch.device("cpu"))
+    native = deterministic == "off"
+    assert trainer.stack.native_kernels is native
+    assert (trainer._rollout_policy() is not None) is native

@@ -160,3 +160,30 @@ def test_a_batch_evaluates_as_its_runs_alone(
     assert _metrics(together) == _metrics(alone)
     steps = [[row["steps"] for row in r.evaluator.rows] for r in together]
     assert steps[1][-1] == 1280 and len(steps[1]) > len(steps[0]) > 2
+
+
+def test_draws_tables_observe_as_the_generators_they_come_from() -> None:
+    """Canvases reading RAD draws from per-copy tables (an evaluation's memoised episodes) give
+    the observations of the same copies drawing from generators in the same state; a table
+    holds the observations after steps, so a reset's is refused."""
+    from crop_marl.rl.canvas import Canvases
+    from crop_marl.rl.evaluate import eval_cores, start_episode
+
+    options = {"env": "Mazes7", "observation": "rad"}
+    cores = eval_cores(options, 3)
+    episodes = [start_episode(core, e, 11, None) for e, core in enumerate(cores)]
+    states = [ep.rng.bit_generator.state for ep in episodes]
+    tables = [ep.rng.random((c.world.max_steps, 8)) for ep, c in zip(episodes, cores, strict=True)]
+    rngs = []
+    for state in states:
+        bits = np.random.PCG64()
+        bits.state = state
+        rngs.append(np.random.Generator(bits))
+    with_rngs, with_tables = Canvases(cores, rngs=rngs), Canvases(cores, draws=tables)
+    with pytest.raises(ValueError, match="after steps, not a reset"):
+        with_tables.observe()
+    for step in range(5):
+        actions = np.full(3, step % 4)
+        for grid in (with_rngs, with_tables):
+            grid.move(actions)
+        np.testing.assert_array_equal(with_tables.observe(), with_rngs.observe())

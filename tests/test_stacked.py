@@ -333,10 +333,11 @@ def test_a2c_update_matches_sb3_train(hyper: dict[str, Any], native_kernels: boo
 
 def test_select_keeps_the_chosen_runs() -> None:
     models = [sb3_rollout(PPO, seed=s, n_steps=32) for s in range(3)]
-    stack = stacked_from(models)
+    stack = stacked_from(models, native_kernels=True)
     optimizer = StackedAdam(stack, 1e-5, (0.9, 0.999))
     optimizer.exp_avg.normal_()
     kept = stack.select([2, 0])
+    assert kept.native_kernels  # the kept runs go on with the same arithmetic
     kept_opt = optimizer.select(kept, [2, 0])
     for new, old in ((0, 2), (1, 0)):
         for a, b in zip(
@@ -361,3 +362,19 @@ def test_a_policy_of_another_architecture_is_refused() -> None:
     stack = StackedActorCritic(1, 25, 4, "cpu")
     with pytest.raises(ValueError, match="64x64"):
         stack.load_sb3(0, model.policy)
+
+
+def test_a_forward_pass_returns_views_the_next_one_of_its_size_overwrites() -> None:
+    """forward's outputs live in work buffers kept per minibatch size (no allocation a step):
+    equal to a fresh stack's, and overwritten by the next pass of that size only."""
+    models = [sb3_rollout(PPO, seed=s, n_steps=32) for s in range(2)]
+    stack = stacked_from(models)
+    obs = with_ones(torch.randint(0, 5, (2, 64, stack.D)).float())
+    logits, values = stack.forward(obs)
+    first = logits.clone(), values.clone()
+    fresh = stacked_from(models).forward(obs)
+    assert torch.equal(first[0], fresh[0]) and torch.equal(first[1], fresh[1])
+    stack.forward(obs[:, :16])  # another size: its own buffers
+    assert torch.equal(logits, first[0])
+    stack.forward(obs.flip(1))
+    assert not torch.equal(logits, first[0])
