@@ -106,7 +106,7 @@ def augment_drawn(full_obs: NDArray[Any], u: NDArray[np.float64], plan: tuple) -
     crops are one flat gather and scatter for all grids, the cutouts one mask."""
     n, rows, cols = full_obs.shape
     ch, cw, h0, hn, w0, wn, blank = plan
-    window, scales = _flat_plan(rows, cols, ch, cw, hn, wn)
+    window, scales, r, c = _flat_plan(rows, cols, ch, cw, hn, wn)
     # int() of a non-negative float64 is its floor, as astype(int64) is; the products are
     # _augment's, column by column
     at = (u[:, :6] * scales).astype(np.int64)  # crop row, col; paste row, col; cut h, w offsets
@@ -119,27 +119,23 @@ def augment_drawn(full_obs: NDArray[Any], u: NDArray[np.float64], plan: tuple) -
     h, w = h0 + at[:, 4], w0 + at[:, 5]
     y = (u[:, 6] * (rows - h + 1)).astype(np.int64)
     x = (u[:, 7] * (cols - w + 1)).astype(np.int64)
-    r, c = _ROWS[:rows], _ROWS[:cols]
     in_rows = (r >= y[:, None]) & (r < (y + h)[:, None])  # (n, rows)
     in_cols = (c >= x[:, None]) & (c < (x + w)[:, None])  # (n, cols)
     np.putmask(out, in_rows[:, :, None] & in_cols[:, None, :], FILL)  # a side of 0 cuts nothing
     return out
 
 
-_ROWS = np.arange(256)
-
-
 @lru_cache(maxsize=256)
 def _flat_plan(
     rows: int, cols: int, ch: int, cw: int, hn: int, wn: int
-) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-    """A (ch, cw) crop's flat cells in a (rows, cols) grid, and the factors of the first six
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.int64], NDArray[np.int64]]:
+    """A (ch, cw) crop's flat cells in a (rows, cols) grid, the factors of the first six
     draws (crop row and col, paste row and col, cutout height and width, with hn and wn the
-    numbers of cutout sizes)."""
+    numbers of cutout sizes), and the grid's row and column indices."""
     window = (np.arange(ch)[:, None] * cols + np.arange(cw)).reshape(-1)
     free_rows, free_cols = rows - ch + 1, cols - cw + 1
     scales = np.array([free_rows, free_cols, free_rows, free_cols, hn, wn], dtype=np.float64)
-    return window, scales
+    return window, scales, np.arange(rows), np.arange(cols)
 
 
 @dataclass(frozen=True)

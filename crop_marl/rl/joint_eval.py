@@ -206,11 +206,8 @@ def _play_group(
     for core in {id(core): core for core in all_cores}.values():
         if not hasattr(core.world, "positions"):  # never reset: Canvases read a current state
             start_episode(core, 0, 0, None)
-    rad = all(start.draws is not None for start in starts)
-    if rad:
-        grid = Canvases(all_cores, draws=[start.draws for start in starts])
-    else:
-        grid = Canvases(all_cores, rngs=[start.rng() for start in starts])
+    rad = starts[0].draws is not None  # one observation type: every start has draws or none
+    grid = Canvases(all_cores, draws=[start.draws for start in starts] if rad else None)
     for k, start in enumerate(starts):
         grid.place(k, start.layout, start.cell)
     job_of = np.concatenate([np.full(s.copies, j) for j, s in enumerate(state)])
@@ -236,10 +233,8 @@ def _play_group(
                 start = _start_of(grid.cores[k], s.key, s.next_episode, s.job.seed)
                 begun.append(start.obs)
                 grid.place(k, start.layout, start.cell)
-                if rad:
+                if start.draws is not None:
                     grid.set_draws(k, start.draws)
-                else:
-                    grid.rngs[k] = start.rng()
                 slot_episode[k], slot_return[k] = s.next_episode, 0.0
                 started.append(k)
                 s.next_episode += 1
@@ -255,23 +250,14 @@ def _play_group(
 @dataclass(frozen=True)
 class _Start:
     """What an episode's reset gives the arrays: its layout, the agent's cell, its first
-    observation and (RAD) its generator's state after the reset, and the draws of the
-    augmentations it gives the observations after the steps, (max_steps, 8), row t − 1 for
-    step t (the episode's generator serves nothing else, so they can be drawn at once)."""
+    observation and (RAD) the draws of the augmentations it gives the observations after the
+    steps, (max_steps, 8), row t − 1 for step t (the episode's generator serves nothing else,
+    so they can be drawn at once)."""
 
     layout: Any
     cell: tuple[int, int]
     obs: NDArray[Any]
-    rng_state: dict[str, Any] | None
-    draws: NDArray[np.float64] | None = None
-
-    def rng(self) -> np.random.Generator | None:
-        """A generator in the state the reset left the episode's in (None: nothing draws)."""
-        if self.rng_state is None:
-            return None
-        bits = np.random.PCG64()
-        bits.state = self.rng_state
-        return np.random.Generator(bits)
+    draws: NDArray[np.float64] | None
 
 
 def _start_of(core: GridCore, key: tuple[Any, ...], e: int, seed: int) -> _Start:
@@ -282,12 +268,12 @@ def _start_of(core: GridCore, key: tuple[Any, ...], e: int, seed: int) -> _Start
     start = _STARTS.get(memo)
     if start is None:
         episode = start_episode(core, e, seed, None)
-        rad = isinstance(core.observation, Rad)
-        state = episode.rng.bit_generator.state if rad else None
         # eight doubles per step in a row: random((T, 8)) gives T calls of random(8)'s numbers
-        table = episode.rng.random((core.world.max_steps, 8)) if rad else None
+        table = None
+        if isinstance(core.observation, Rad):
+            table = episode.rng.random((core.world.max_steps, 8))
         cell = tuple(int(v) for v in core.world.positions[0])
-        start = _Start(core.layout, (cell[0], cell[1]), episode.obs[0], state, table)
+        start = _Start(core.layout, (cell[0], cell[1]), episode.obs[0], table)
         if len(_STARTS) >= _STARTS_KEPT:
             _STARTS.clear()
         _STARTS[memo] = start
