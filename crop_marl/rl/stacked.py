@@ -32,9 +32,10 @@ and ``torch.optim`` is most of an SB3 minibatch step at these sizes. :func:`ppo_
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -44,14 +45,24 @@ HIDDEN = 64
 """SB3's default ``net_arch`` for on-policy algorithms: ``dict(pi=[64, 64], vf=[64, 64])``."""
 
 
-def _constant(value: float) -> torch.Tensor:
-    """``value`` as a 0-dim float32 tensor: a Python number in a torch op is wrapped and cast
-    on every call (about 2 µs at these sizes), a tensor of the op's dtype is not; the results
-    are the same bits (the number is cast to float32 either way)."""
-    return torch.tensor(value, dtype=torch.float32)
+def _constant(value: float, device: torch.device) -> torch.Tensor:
+    """``value`` as a 0-dim float32 tensor on ``device``: a Python number in a torch op is
+    wrapped and cast on every call (about 2 µs at these sizes), a tensor of the op's dtype is
+    not; the results are the same bits (the number is cast to float32 either way)."""
+    return torch.tensor(value, dtype=torch.float32, device=device)
 
 
-_ONE, _TWO, _MINUS_ONE, _CLIP_EPS = (_constant(v) for v in (1.0, 2.0, -1.0, 1e-6))
+class _Constants(NamedTuple):
+    one: torch.Tensor
+    two: torch.Tensor
+    minus_one: torch.Tensor
+    clip_eps: torch.Tensor
+
+
+@functools.cache
+def _constants(device: torch.device) -> _Constants:
+    """The updates' constants on ``device`` (made once per device)."""
+    return _Constants(*(_constant(v, device) for v in (1.0, 2.0, -1.0, 1e-6)))
 
 
 class StackedActorCritic:
@@ -415,7 +426,8 @@ class StackedActorCritic:
             part = (block * block).sum((0, 2))
             squares = part if squares is None else squares + part
         norms = squares.sqrt()
-        coef = (max_norm / (norms + _CLIP_EPS)).clamp_(max=_ONE).view(1, -1, 1)
+        c = _constants(self.device)
+        coef = (max_norm / (norms + c.clip_eps)).clamp_(max=c.one).view(1, -1, 1)
         for block in self._grad_blocks:
             block.mul_(coef)
         return norms
@@ -435,7 +447,7 @@ def tanh_into(x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     """tanh(x) into ``out`` as 2·σ(2x) − 1, ``x`` a temporary (scaled in place): torch's CPU
     tanh costs about twice its sigmoid at these sizes; the two agree to a few float32 ulps of 1
     (|Δ| ≤ 2.4e-7)."""
-    return tanh_of_doubled(x.mul_(_TWO), out)
+    return tanh_of_doubled(x.mul_(_constants(x.device).two), out)
 
 
 def tanh_of_doubled(x2: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
@@ -443,7 +455,7 @@ def tanh_of_doubled(x2: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     torch.sigmoid(x2, out=out)
     # −1 + 2·σ in one pass: the product by 2 is exact, so one rounding either way (the bits of
     # out.mul_(2).sub_(1))
-    return torch.add(_MINUS_ONE, out, alpha=2, out=out)
+    return torch.add(_constants(out.device).minus_one, out, alpha=2, out=out)
 
 
 def with_ones(x: torch.Tensor) -> torch.Tensor:
@@ -489,7 +501,7 @@ class StackedAdam:
         """One Adam step with learning rates ``lr`` (S,)."""
         model = self.model
         self.step_count += 1
-        self._step.add_(_ONE)
+        self._step.add_(_constants(model.device).one)
         beta1, beta2 = self.betas
         if np.all(lr == lr[0]):
             # torch's fused kernel (what fast_torch gives SB3): one call for all runs' parameters
@@ -769,10 +781,12 @@ def ppo_update(
     shape = (settings.n_epochs, len(batches), S, size)
     logs = [torch.zeros(shape, device=device) for _ in range(5)]
     A = model.A
+    one = _constants(device).one
     # per minibatch size (the last may be shorter): the value loss's and the policy loss's
     # gradient factors, and the entropy's
     factors = {
-        n: (vf2 / n, _constant(-1.0 / n), ent / n) for n in {b.stop - b.start for b in batches}
+        n: (vf2 / n, _constant(-1.0 / n, device), ent / n)
+        for n in {b.stop - b.start for b in batches}
     }
     for epoch in range(settings.n_epochs):
         perm = torch.as_tensor(permutations[epoch], device=device)
@@ -825,14 +839,14 @@ def ppo_update(
                 torch.mul(value_error, value_error, out=out[1])
                 out[2].copy_(neg_entropy.view(S, n))
                 out[3].view(S, n, 1).copy_(ratio != clipped)
-                torch.sub(ratio - _ONE, log_ratio, out=out[4].view(S, n, 1))
+                torch.sub(ratio - one, log_ratio, out=out[4].view(S, n, 1))
             else:  # a last, shorter minibatch: its means, spread over a row
                 parts = (
                     torch.minimum(surrogate, surrogate_clipped),
                     value_error * value_error,
                     neg_entropy,
                     (ratio != clipped).float(),
-                    (ratio - _ONE) - log_ratio,
+                    (ratio - one) - log_ratio,
                 )
                 for log, part in zip(epoch_logs, parts, strict=True):
                     log[k] = part.reshape(S, n).mean(1, keepdim=True)
