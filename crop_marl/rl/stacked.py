@@ -41,6 +41,8 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from . import fused
+
 HIDDEN = 64
 """SB3's default ``net_arch`` for on-policy algorithms: ``dict(pi=[64, 64], vf=[64, 64])``."""
 
@@ -83,12 +85,13 @@ class StackedActorCritic:
 
     Attributes:
         native_kernels: whether :meth:`backward` takes tanh's derivative in torch's one
-            ``tanh_backward`` kernel (one pass, against a product and an ``addcmul``), the
+            ``tanh_backward`` kernel (one pass, against a product and an ``addcmul``) and the
             updates' log-softmax runs along the heads' own (S, A, n) layout (one kernel, against
-            a logsumexp over a strided last dim) and RMSprop takes numpy's square root (a
-            vectorised instruction, where torch's CPU kernel is several times slower and slower
-            still on denormal averages). Each agrees with the portable path to a few float32
-            ulps, so a run's numbers are the same up to rounding, not the same bits.
+            a logsumexp over a strided last dim). On the CPU (:attr:`fused`) the updates'
+            elementwise work between the products (the losses' gradients, the logged figures,
+            the gradient clipping, RMSprop's step) runs instead as the compiled loops of
+            :mod:`crop_marl.rl.fused`, one call each. Each agrees with the portable path to
+            float32 rounding, so a run's numbers are the same up to rounding, not the same bits.
 
     Parameters start at zero: load each run's from an SB3 policy with :meth:`load_sb3`.
     """
@@ -121,6 +124,18 @@ class StackedActorCritic:
         self.g1, self.g2, self.g3 = grads["w1"], grads["w2"], grads["w3"]
         self.w1v, self.g1v = views.get("w1v"), grads.get("w1v")
         self._grad_blocks = self.run_blocks(self.grad)  # what every clip_grad_norm reads
+        self.fused = native_kernels and self.device.type == "cpu"
+        """Whether the updates' elementwise work runs in :mod:`crop_marl.rl.fused`."""
+        if self.fused:
+            # (offset, k, m) of each (k, S, m) run block of theta's layout, for fused's loops
+            self.block_table = np.array(
+                [[offset, block.shape[0], block.shape[2]] for offset, block in zip(
+                    np.cumsum([0, *self.sizes.values()])[:-1], self._grad_blocks, strict=True
+                )],
+                dtype=np.int64,
+            )  # fmt: skip
+            self.theta_array, self.grad_array = self.theta.numpy(), self.grad.numpy()
+            self._norms = np.empty(S, dtype=np.float32)
         # the weight views the passes read (views of theta, which is updated in place)
         self._w3_T = self.w3.transpose(1, 2)
         self._w3_tanh_T = self.w3[:, : self.H].transpose(1, 2)
@@ -298,8 +313,19 @@ class StackedActorCritic:
                     "dpre1_nets": dpre1.permute(2, 0, 1, 3),
                     "dpre1_flat": dpre1.view(S, n, 2 * H),
                 }
+            if self.fused:
+                bufs["heads_array"], bufs["dout_array"] = heads.numpy(), dout.numpy()
             self._buffers[n] = bufs
         return bufs
+
+    def output_arrays(self, n: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """numpy views (CPU stacks with :attr:`fused` only) of the buffers of passes of ``n``
+        samples: the heads' product that :meth:`forward` writes, (2S, A, n) (logits in
+        ``[:S]``, values in row 0 of ``[S:]``), and the gradient w.r.t. it that
+        :meth:`backward_from_output_grad` reads, (2S, n, A) (logits' in ``[:S]``, values' in
+        column 0 of ``[S:]``, whose other columns must stay zero)."""
+        bufs = self._scratch(n)
+        return bufs["heads_array"], bufs["dout_array"]
 
     def _critic_input(self, x: torch.Tensor, critic_x: torch.Tensor | None) -> torch.Tensor:
         if self.C is None:
@@ -361,6 +387,14 @@ class StackedActorCritic:
         bufs = self._scratch(x.shape[1])
         bufs["dout_logits"].copy_(dlogits)
         bufs["dout_values"].copy_(dvalues)
+        self.backward_from_output_grad(x, critic_x)
+
+    def backward_from_output_grad(
+        self, x: torch.Tensor, critic_x: torch.Tensor | None = None
+    ) -> None:
+        """:meth:`backward` with the gradients w.r.t. the outputs already in the buffer of
+        :meth:`output_arrays` (written there by :mod:`crop_marl.rl.fused`)."""
+        bufs = self._scratch(x.shape[1])
         # g3 through its transpose, as in forward
         self.g3.copy_(torch.bmm(bufs["dout_T"], bufs["h2"], out=bufs["g3_T"]).transpose(1, 2))
         dh = torch.bmm(bufs["dout"], self._w3_tanh_T, out=bufs["dh2"])
@@ -421,6 +455,9 @@ class StackedActorCritic:
     def clip_grad_norm(self, max_norm: torch.Tensor) -> torch.Tensor:
         """Scale each run's gradient to norm at most ``max_norm`` (S,), as
         ``torch.nn.utils.clip_grad_norm_`` does per model; returns the norms before (S,)."""
+        if self.fused:
+            fused.clip_grad_norms(self.grad_array, self.block_table, max_norm.numpy(), self._norms)
+            return torch.from_numpy(self._norms.copy())
         squares = None
         for block in self._grad_blocks:
             part = (block * block).sum((0, 2))
@@ -564,11 +601,14 @@ class StackedRMSprop:
         model = self.model
         self.step_count += 1
         grad = model.grad
+        if model.fused:
+            fused.rmsprop_step(
+                model.theta_array, model.grad_array, self.square_avg.numpy(), model.block_table,
+                np.asarray(lr, dtype=np.float32), np.float32(self.alpha), np.float32(self.eps),
+            )  # fmt: skip
+            return
         self.square_avg.mul_(self.alpha).addcmul_(grad, grad, value=1 - self.alpha)
-        if model.native_kernels and model.device.type == "cpu":
-            avg = torch.from_numpy(np.sqrt(self.square_avg.numpy())).add_(self.eps)
-        else:
-            avg = self.square_avg.sqrt().add_(self.eps)
+        avg = self.square_avg.sqrt().add_(self.eps)
         if np.all(lr == lr[0]):
             model.theta.addcdiv_(grad, avg, value=-float(lr[0]))
         else:
@@ -779,7 +819,7 @@ def ppo_update(
     # min(surrogates), squared value error, −entropy, clipped or not, approx KL
     size = batches[0].stop - batches[0].start
     shape = (settings.n_epochs, len(batches), S, size)
-    logs = [torch.zeros(shape, device=device) for _ in range(5)]
+    logs = torch.zeros((5, *shape), device=device)
     A = model.A
     one = _constants(device).one
     # per minibatch size (the last may be shorter): the value loss's and the policy loss's
@@ -790,18 +830,24 @@ def ppo_update(
     }
     for epoch in range(settings.n_epochs):
         perm = torch.as_tensor(permutations[epoch], device=device)
-        rows = (perm + offsets).view(-1)
-        obs = data.obs.view(S * N, -1).index_select(0, rows).view(S, N, -1)
-        critic_obs = None
-        if data.critic_obs is not None:
-            critic_obs = data.critic_obs.view(S * N, -1).index_select(0, rows).view(S, N, -1)
-        actions = torch.gather(data.actions, 1, perm)[..., None]
-        onehot = torch.zeros(S, N, A, device=device).scatter_(2, actions, 1.0)
-        old_log_prob = torch.gather(data.log_probs, 1, perm)[..., None]
+        rows = perm + offsets  # (S, N) each sample's row in data.obs viewed (S·N, D + 1)
+        actions = torch.gather(data.actions, 1, perm)
+        old_log_prob = torch.gather(data.log_probs, 1, perm)
         returns = torch.gather(data.returns, 1, perm)
         adv = torch.gather(data.advantages, 1, perm)
         if settings.normalize_advantage:
             adv = _normalized(adv, batches)
+        if model.fused:
+            samples = (actions, old_log_prob, returns, adv)
+            _ppo_epoch_fused(model, optimizer, settings, data, rows, samples, logs[:, epoch])
+            continue
+        obs = data.obs.view(S * N, -1).index_select(0, rows.view(-1)).view(S, N, -1)
+        critic_obs = None
+        if data.critic_obs is not None:
+            critic_obs = data.critic_obs.view(S * N, -1).index_select(0, rows.view(-1))
+            critic_obs = critic_obs.view(S, N, -1)
+        actions, old_log_prob = actions[..., None], old_log_prob[..., None]
+        onehot = torch.zeros(S, N, A, device=device).scatter_(2, actions, 1.0)
         adv = adv[..., None]
         # every minibatch's views at once (split's chunks are _minibatches' slices)
         chunks = [t.split(size, 1) for t in (obs, actions, onehot, old_log_prob, returns, adv)]
@@ -851,7 +897,7 @@ def ppo_update(
                 for log, part in zip(epoch_logs, parts, strict=True):
                     log[k] = part.reshape(S, n).mean(1, keepdim=True)
     # (figure, epoch, minibatch, run)
-    host = np.stack([log.mean(-1).cpu().numpy() for log in logs]).astype(np.float64)
+    host = logs.mean(-1).cpu().numpy().astype(np.float64)
     last = host[:, -1, -1]  # SB3 logs the last minibatch's total loss
     loss = (
         -last[0] + np.asarray(settings.ent_coef) * last[2] + np.asarray(settings.vf_coef) * last[1]
@@ -866,6 +912,62 @@ def ppo_update(
         "train/clip_range": clip,
     }
     return UpdateStats(stats)
+
+
+def _ppo_epoch_fused(
+    model: StackedActorCritic,
+    optimizer: StackedAdam,
+    settings: PPOSettings,
+    data: Rollout,
+    rows: torch.Tensor,
+    samples: tuple[torch.Tensor, ...],
+    logs: torch.Tensor,
+) -> None:
+    """One epoch of :func:`ppo_update` with the minibatch's elementwise work in one
+    :func:`~crop_marl.rl.fused.ppo_minibatch_grads` call (CPU stacks with ``fused``).
+
+    Args:
+        rows: (S, N) the epoch's order: the rows of ``data.obs`` viewed (S·N, D + 1). Each
+            minibatch's observations are gathered as it comes, into a buffer kept for the
+            epoch (a gathered epoch of a 121-cell observation is 32 MB at 8 runs: written and
+            read back from memory, where a minibatch's stays in the cache for its product).
+        samples: (S, N) each, in that order: actions, old log-probabilities, returns,
+            advantages (normalised per minibatch where the settings say).
+        logs: (5, minibatches, S, batch size) written: the figures
+            :func:`~crop_marl.rl.fused.ppo_minibatch_grads` logs per sample (a last, shorter
+            minibatch's row holds their means).
+    """
+    S, size = model.S, settings.batch_size
+    arrays = [t.numpy() for t in samples]
+    clip = np.asarray(settings.clip_range, dtype=np.float64)
+    low, high = (1 - clip).astype(np.float32), (1 + clip).astype(np.float32)
+    vf2 = (2 * np.asarray(settings.vf_coef, dtype=np.float64)).astype(np.float32)
+    ent = np.asarray(settings.ent_coef, dtype=np.float32)
+    with_entropy = bool(np.any(ent != 0))
+    max_norm = torch.as_tensor(settings.max_grad_norm, dtype=torch.float32)
+    log_array = logs.numpy()
+    sources = [t.view(-1, t.shape[-1]) for t in (data.obs, data.critic_obs) if t is not None]
+    buffers: dict[int, list[torch.Tensor]] = {}
+    for k, chunk in enumerate(rows.split(size, 1)):
+        n = chunk.shape[1]
+        if n not in buffers:
+            buffers[n] = [torch.empty(S, n, t.shape[-1]) for t in sources]
+        index = chunk.reshape(-1)
+        for source, buffer in zip(sources, buffers[n], strict=True):
+            torch.index_select(source, 0, index, out=buffer.view(S * n, -1))
+        x, xc = buffers[n][0], (buffers[n][1] if len(sources) > 1 else None)
+        model.forward(x, xc)
+        heads, dout = model.output_arrays(n)
+        out = log_array[:, k] if n == size else np.empty((5, S, n), dtype=np.float32)
+        fused.ppo_minibatch_grads(
+            heads, *arrays, k * size, low, high, vf2 / n, np.float32(-1.0 / n), ent / n,
+            with_entropy, dout, out,
+        )  # fmt: skip
+        model.backward_from_output_grad(x, xc)
+        model.clip_grad_norm(max_norm)
+        optimizer.step(settings.lr)
+        if n != size:  # a last, shorter minibatch: its means, spread over a row
+            log_array[:, k] = out.mean(-1, keepdims=True)
 
 
 @dataclass
@@ -896,6 +998,9 @@ def a2c_update(
     adv = data.advantages
     if settings.normalize_advantage:
         adv = (adv - adv.mean(1, keepdim=True)) / (adv.std(1, keepdim=True) + 1e-8)
+    max_norm = torch.as_tensor(settings.max_grad_norm, dtype=torch.float32, device=device)
+    if model.fused:
+        return _a2c_update_fused(model, optimizer, data, settings, adv, max_norm)
     logits, values = model.forward(data.obs, data.critic_obs)
     log_softmax = model.log_softmax(logits) if model.native_kernels else logits.log_softmax(-1)
     probs = log_softmax.exp()
@@ -909,9 +1014,7 @@ def a2c_update(
         dlogits += probs * (log_softmax - neg_entropy) * (ent / N)
     policy_loss = -(adv[..., None] * log_prob).mean((1, 2))
     model.backward(data.obs, dlogits, dvalues, data.critic_obs)
-    model.clip_grad_norm(
-        torch.as_tensor(settings.max_grad_norm, dtype=torch.float32, device=device)
-    )
+    model.clip_grad_norm(max_norm)
     optimizer.step(settings.lr)
     stats = {
         "train/policy_loss": policy_loss,
@@ -919,6 +1022,35 @@ def a2c_update(
         "train/entropy_loss": neg_entropy.mean((1, 2)),
     }
     return UpdateStats({k: v.cpu().numpy().astype(np.float64) for k, v in stats.items()})
+
+
+def _a2c_update_fused(
+    model: StackedActorCritic,
+    optimizer: StackedRMSprop | StackedAdam,
+    data: Rollout,
+    settings: A2CSettings,
+    advantages: torch.Tensor,
+    max_norm: torch.Tensor,
+) -> UpdateStats:
+    """:func:`a2c_update`'s step with the elementwise work in one
+    :func:`~crop_marl.rl.fused.a2c_grads` call (CPU stacks with ``fused``)."""
+    S, N = data.actions.shape
+    model.forward(data.obs, data.critic_obs)
+    heads, dout = model.output_arrays(N)
+    vf = np.asarray(settings.vf_coef, dtype=np.float32)
+    ent = np.asarray(settings.ent_coef, dtype=np.float32)
+    logs = np.empty((3, S), dtype=np.float32)
+    fused.a2c_grads(
+        heads, data.actions.numpy(), data.returns.numpy(), advantages.numpy(),
+        vf * np.float32(2.0 / N), ent / N, bool(np.any(ent != 0)), dout, logs,
+    )  # fmt: skip
+    model.backward_from_output_grad(data.obs, data.critic_obs)
+    model.clip_grad_norm(max_norm)
+    optimizer.step(settings.lr)
+    names = ("train/policy_loss", "train/value_loss", "train/entropy_loss")
+    return UpdateStats(
+        {name: row.astype(np.float64) for name, row in zip(names, logs, strict=True)}
+    )
 
 
 __all__ = [

@@ -1,0 +1,281 @@
+"""The stacked update's elementwise work as compiled loops (numba), for runs with native kernels.
+
+Between its matrix products a minibatch step of :func:`~crop_marl.rl.stacked.ppo_update` does
+about forty torch calls on arrays of a few thousand values: the log-softmax of the logits, the
+clipped surrogate's and the value loss's gradients, the entropy's, the figures SB3 logs, then the
+per-run gradient norms and their clipping. At these sizes each call costs its dispatch, not its
+arithmetic (4-8 µs each, about 0.3 ms of a 1.6 ms step at 8 runs), so runs that need not keep
+torch's bits (``native_kernels``) do each of the two in one pass here:
+
+- :func:`ppo_minibatch_grads` and :func:`a2c_grads`: from the heads' product (the last forward
+  pass's logits and values) to the loss's gradient w.r.t. them, in the buffer that
+  :meth:`~crop_marl.rl.stacked.StackedActorCritic.backward_from_output_grad` reads, and the
+  logged figures;
+- :func:`clip_grad_norms`: every run's gradient norm over its blocks of the flat ``grad``, and
+  the scaling of those over ``max_norm``;
+- :func:`rmsprop_step`: A2C's optimizer step in one pass, with a learning rate per run (torch's
+  takes four passes, and its square root is several times slower than a vectorised one; Adam
+  stays torch's fused kernel, which a loop here does not beat).
+
+They compute what the torch ops compute, in float32, in another order: a run's numbers agree with
+the torch path's to float32 rounding (tests/test_stacked.py checks both against SB3). The loops
+are compiled on first use and cached on disk (numba's ``cache=True``: a few seconds once, then
+about 0.1 s a process).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+# error_model="numpy": a division by zero gives inf or nan, as in torch, instead of raising
+# (numba's default checks every division, which keeps its loops from vectorising)
+_jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+
+
+@_jit
+def _log_softmax_stats(
+    h: NDArray[np.float32], lse: NDArray[np.float32], neg_entropy: NDArray[np.float32]
+) -> None:
+    """Per sample i of one run's (A, n) logits ``h``: ``lse[i]`` = logsumexp over the actions and
+    ``neg_entropy[i]`` = Σ p log p."""
+    A, n = h.shape
+    for i in range(n):
+        m = h[0, i]
+        for a in range(1, A):
+            m = max(m, h[a, i])
+        z = np.float32(0.0)
+        for a in range(A):
+            z += np.float32(math.exp(h[a, i] - m))
+        lse[i] = m + np.float32(math.log(z))
+    neg_entropy[:] = 0.0
+    for a in range(A):
+        for i in range(n):
+            log_p = h[a, i] - lse[i]
+            neg_entropy[i] += np.float32(math.exp(log_p)) * log_p
+
+
+@_jit
+def _policy_grads(
+    h: NDArray[np.float32],
+    actions: NDArray[np.int64],
+    lse: NDArray[np.float32],
+    neg_entropy: NDArray[np.float32],
+    grad_log_prob: NDArray[np.float32],
+    ent_factor: np.float32,
+    with_entropy: bool,
+    out: NDArray[np.float32],
+) -> None:
+    """One run's (n, A) gradient w.r.t. its logits ``h`` (A, n): the policy term
+    ``grad_log_prob[i]·(onehot − p)`` plus, ``with_entropy``, ``ent_factor·p·(log p + H)``."""
+    A, n = h.shape
+    for a in range(A):
+        for i in range(n):
+            log_p = h[a, i] - lse[i]
+            p = np.float32(math.exp(log_p))
+            d = ((np.float32(1.0) if a == actions[i] else np.float32(0.0)) - p) * grad_log_prob[i]
+            if with_entropy:
+                d += p * (log_p - neg_entropy[i]) * ent_factor
+            out[i, a] = d
+
+
+@_jit
+def ppo_minibatch_grads(
+    heads: NDArray[np.float32],
+    actions: NDArray[np.int64],
+    old_log_prob: NDArray[np.float32],
+    returns: NDArray[np.float32],
+    advantages: NDArray[np.float32],
+    start: int,
+    clip_low: NDArray[np.float32],
+    clip_high: NDArray[np.float32],
+    vf_factor: NDArray[np.float32],
+    pg_factor: np.float32,
+    ent_factor: NDArray[np.float32],
+    with_entropy: bool,
+    dout: NDArray[np.float32],
+    logs: NDArray[np.float32],
+) -> None:
+    """One PPO minibatch of every run: the loss's gradient w.r.t. the heads' outputs, and the
+    per-sample figures SB3 logs.
+
+    Args:
+        heads: (2S, A, n) the forward pass's heads product: runs' logits in ``[:S]``, values in
+            row 0 of ``[S:]``.
+        actions, old_log_prob, returns, advantages: (S, N) the epoch's samples in its order; the
+            minibatch is columns ``start : start + n``.
+        clip_low, clip_high, vf_factor, ent_factor: (S,) ``1 ∓ clip_range``, ``2·vf_coef / n``
+            and ``ent_coef / n``; ``pg_factor`` = −1 / n.
+        dout: (2S, n, A) written: the gradients w.r.t. the logits in ``[:S]``, w.r.t. the values
+            in column 0 of ``[S:]`` (its other columns are left as they are, zero).
+        logs: (5, S, n) written: min(surrogate, clipped surrogate), squared value error,
+            Σ p log p, 1 where the ratio was clipped, the approximate KL ``(r − 1) − log r``.
+    """
+    S = heads.shape[0] // 2
+    n = heads.shape[2]
+    lse = np.empty(n, np.float32)
+    neg_entropy = np.empty(n, np.float32)
+    grad_log_prob = np.empty(n, np.float32)
+    for s in range(S):
+        h = heads[s]
+        _log_softmax_stats(h, lse, neg_entropy)
+        for i in range(n):
+            j = start + i
+            log_ratio = h[actions[s, j], i] - lse[i] - old_log_prob[s, j]
+            ratio = np.float32(math.exp(log_ratio))
+            clipped = min(max(ratio, clip_low[s]), clip_high[s])
+            surrogate = ratio * advantages[s, j]
+            surrogate_clipped = clipped * advantages[s, j]
+            # the gradient flows through the unclipped term where it is the minimum
+            flows = surrogate <= surrogate_clipped
+            grad_log_prob[i] = (surrogate if flows else np.float32(0.0)) * pg_factor
+            value_error = heads[S + s, 0, i] - returns[s, j]
+            dout[S + s, i, 0] = value_error * vf_factor[s]
+            logs[0, s, i] = min(surrogate, surrogate_clipped)
+            logs[1, s, i] = value_error * value_error
+            logs[2, s, i] = neg_entropy[i]
+            logs[3, s, i] = np.float32(1.0) if ratio != clipped else np.float32(0.0)
+            logs[4, s, i] = (ratio - np.float32(1.0)) - log_ratio
+        _policy_grads(
+            h, actions[s, start:], lse, neg_entropy, grad_log_prob, ent_factor[s], with_entropy,
+            dout[s],
+        )  # fmt: skip
+
+
+@_jit
+def a2c_grads(
+    heads: NDArray[np.float32],
+    actions: NDArray[np.int64],
+    returns: NDArray[np.float32],
+    advantages: NDArray[np.float32],
+    vf_factor: NDArray[np.float32],
+    ent_factor: NDArray[np.float32],
+    with_entropy: bool,
+    dout: NDArray[np.float32],
+    logs: NDArray[np.float32],
+) -> None:
+    """A2C's loss over each run's whole rollout: its gradient w.r.t. the heads' outputs.
+
+    Args:
+        heads: (2S, A, N) the forward pass's heads product (as :func:`ppo_minibatch_grads`).
+        actions, returns, advantages: (S, N).
+        vf_factor, ent_factor: (S,) ``2·vf_coef / N`` and ``ent_coef / N``.
+        dout: (2S, N, A) written as in :func:`ppo_minibatch_grads`.
+        logs: (3, S) written: the policy loss −mean(A·log π), the value loss mean((v − R)²), and
+            the mean of Σ p log p.
+    """
+    S = heads.shape[0] // 2
+    N = heads.shape[2]
+    lse = np.empty(N, np.float32)
+    neg_entropy = np.empty(N, np.float32)
+    grad_log_prob = np.empty(N, np.float32)
+    for s in range(S):
+        h = heads[s]
+        _log_softmax_stats(h, lse, neg_entropy)
+        policy_loss = value_loss = entropy = np.float32(0.0)
+        for i in range(N):
+            grad_log_prob[i] = advantages[s, i] * np.float32(-1.0 / N)
+            policy_loss -= advantages[s, i] * (h[actions[s, i], i] - lse[i])
+            value_error = heads[S + s, 0, i] - returns[s, i]
+            dout[S + s, i, 0] = value_error * vf_factor[s]
+            value_loss += value_error * value_error
+            entropy += neg_entropy[i]
+        _policy_grads(
+            h, actions[s], lse, neg_entropy, grad_log_prob, ent_factor[s], with_entropy, dout[s]
+        )
+        logs[0, s] = policy_loss / N
+        logs[1, s] = value_loss / N
+        logs[2, s] = entropy / N
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=True)
+def _add_block_squares(
+    grad: NDArray[np.float32], blocks: NDArray[np.int64], squares: NDArray[np.float32]
+) -> None:
+    """Add each run's sum of squared gradients over ``blocks`` into ``squares`` (S,) (fastmath:
+    the sums may be reordered, so they vectorize)."""
+    S = squares.shape[0]
+    for b in range(blocks.shape[0]):
+        offset, k, m = blocks[b, 0], blocks[b, 1], blocks[b, 2]
+        for kk in range(k):
+            for s in range(S):
+                base = offset + (kk * S + s) * m
+                part = grad[base : base + m]  # (indexing the slice from 0 lets the loop vectorize)
+                acc = np.float32(0.0)
+                for j in range(m):
+                    acc += part[j] * part[j]
+                squares[s] += acc
+
+
+@_jit
+def clip_grad_norms(
+    grad: NDArray[np.float32],
+    blocks: NDArray[np.int64],
+    max_norm: NDArray[np.float32],
+    norms: NDArray[np.float32],
+) -> None:
+    """Scale each run's gradient to norm at most ``max_norm[s]``, as ``clip_grad_norm_`` does
+    (factor ``max_norm / (norm + 1e-6)`` where below 1).
+
+    Args:
+        grad: the flat gradient, laid out as :class:`~crop_marl.rl.stacked.StackedActorCritic`'s
+            ``theta``.
+        blocks: (B, 3) rows ``(offset, k, m)``: a block of ``k·S·m`` values at ``offset``, viewed
+            (k, S, m) with the run on dim 1 (``run_blocks``).
+        max_norm: (S,); norms: (S,) written: the norms before scaling.
+    """
+    S = norms.shape[0]
+    squares = np.zeros(S, np.float32)
+    _add_block_squares(grad, blocks, squares)
+    factor = np.empty(S, np.float32)
+    for s in range(S):
+        norms[s] = math.sqrt(squares[s])
+        factor[s] = min(max_norm[s] / (norms[s] + np.float32(1e-6)), np.float32(1.0))
+    for b in range(blocks.shape[0]):
+        offset, k, m = blocks[b, 0], blocks[b, 1], blocks[b, 2]
+        for kk in range(k):
+            for s in range(S):
+                if factor[s] < 1.0:  # a factor of 1 changes nothing
+                    base = offset + (kk * S + s) * m
+                    part = grad[base : base + m]
+                    c = factor[s]
+                    for j in range(m):
+                        part[j] *= c
+
+
+@_jit
+def rmsprop_step(
+    theta: NDArray[np.float32],
+    grad: NDArray[np.float32],
+    square_avg: NDArray[np.float32],
+    blocks: NDArray[np.int64],
+    lr: NDArray[np.float32],
+    alpha: np.float32,
+    eps: np.float32,
+) -> None:
+    """One step of ``torch.optim.RMSprop`` (no momentum, not centred) in one pass: the running
+    average of squared gradients, then ``theta −= lr[s]·grad / (√avg + eps)``, learning rate
+    ``lr[s]`` for run s (``theta``, ``grad``, ``square_avg`` flat, ``blocks`` as in
+    :func:`clip_grad_norms`)."""
+    S = lr.shape[0]
+    keep = np.float32(1.0) - alpha
+    for b in range(blocks.shape[0]):
+        offset, k, m = blocks[b, 0], blocks[b, 1], blocks[b, 2]
+        for kk in range(k):
+            for s in range(S):
+                base = offset + (kk * S + s) * m
+                p, g, avg = (
+                    theta[base : base + m],
+                    grad[base : base + m],
+                    square_avg[base : base + m],
+                )
+                step = lr[s]
+                for j in range(m):
+                    avg[j] = alpha * avg[j] + keep * g[j] * g[j]
+                    p[j] -= step * g[j] / (np.float32(math.sqrt(avg[j])) + eps)
+
+
+__all__ = ["a2c_grads", "clip_grad_norms", "ppo_minibatch_grads", "rmsprop_step"]

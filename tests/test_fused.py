@@ -1,0 +1,130 @@
+"""The compiled loops of crop_marl.rl.fused against the torch ops they stand in for.
+
+tests/test_stacked.py checks both paths against SB3 for one run; here several runs that differ
+(their own learning rates, clip ranges, coefficients and gradient norms), with and without a
+critic input of its own, go through the fused and the portable updates from the same start.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from crop_marl.rl.stacked import (
+    A2CSettings,
+    PPOSettings,
+    Rollout,
+    StackedActorCritic,
+    StackedAdam,
+    StackedRMSprop,
+    a2c_update,
+    ppo_update,
+    with_ones,
+)
+
+S, D, C, A = 3, 9, 5, 4
+
+
+def twin_stacks(critic_dim: int | None) -> tuple[StackedActorCritic, StackedActorCritic]:
+    """A portable stack and a fused one with the same random parameters."""
+    portable = StackedActorCritic(S, D, A, "cpu", critic_dim=critic_dim)
+    fused = StackedActorCritic(S, D, A, "cpu", critic_dim=critic_dim, native_kernels=True)
+    assert fused.fused and not portable.fused
+    torch.manual_seed(3)
+    portable.theta.normal_(0, 0.3)
+    portable.w3[S:, :, 1:] = 0  # the value heads' unused columns, as load_sb3 leaves them
+    fused.theta.copy_(portable.theta)
+    return portable, fused
+
+
+def rollout(n: int, critic_dim: int | None, seed: int = 0) -> Rollout:
+    g = torch.Generator().manual_seed(seed)
+    critic = None if critic_dim is None else with_ones(torch.randn(S, n, critic_dim, generator=g))
+    values = torch.randn(S, n, generator=g)
+    advantages = torch.randn(S, n, generator=g)
+    return Rollout(
+        obs=with_ones(torch.randn(S, n, D, generator=g)),
+        actions=torch.randint(0, A, (S, n), generator=g),
+        log_probs=-torch.rand(S, n, generator=g) * 2,
+        values=values,
+        advantages=advantages,
+        returns=advantages + values,
+        critic_obs=critic,
+    )
+
+
+@pytest.mark.parametrize("critic_dim", [None, C], ids=["shared-input", "critic-input"])
+@pytest.mark.parametrize("normalize", [True, False])
+def test_fused_ppo_update_follows_the_portable_one(critic_dim: int | None, normalize: bool):
+    portable, fused = twin_stacks(critic_dim)
+    N, epochs = 100, 3  # minibatches of 32: the last is 4 samples
+    data = rollout(N, critic_dim)
+    settings = PPOSettings(
+        lr=np.array([3e-3, 1e-3, 3e-4]),
+        clip_range=np.array([0.2, 0.1, 0.3]),
+        ent_coef=np.array([0.0, 0.01, 0.05]),
+        vf_coef=np.array([0.5, 1.0, 0.25]),
+        max_grad_norm=np.array([0.5, 100.0, 0.05]),  # the middle run is never clipped
+        n_epochs=epochs,
+        batch_size=32,
+        normalize_advantage=normalize,
+    )
+    rng = np.random.default_rng(1)
+    perms = np.stack([np.stack([rng.permutation(N) for _ in range(S)]) for _ in range(epochs)])
+    start = portable.theta.clone()
+    results = []
+    for stack in (portable, fused):
+        results.append(
+            ppo_update(stack, StackedAdam(stack, 1e-5, (0.9, 0.999)), data, settings, perms)
+        )
+    assert not torch.equal(portable.theta, start)
+    torch.testing.assert_close(fused.theta, portable.theta, rtol=0, atol=2e-6)
+    for key, value in results[0].values.items():
+        np.testing.assert_allclose(results[1].values[key], value, rtol=1e-4, atol=1e-7, err_msg=key)
+    assert (fused.w3[S:, :, 1:] == 0).all()  # the value heads' unused columns stay 0
+
+
+@pytest.mark.parametrize("critic_dim", [None, C], ids=["shared-input", "critic-input"])
+def test_fused_a2c_update_follows_the_portable_one(critic_dim: int | None):
+    portable, fused = twin_stacks(critic_dim)
+    data = rollout(20, critic_dim, seed=2)
+    settings = A2CSettings(
+        lr=np.array([7e-4, 1e-2, 5e-4]),
+        ent_coef=np.array([0.0, 0.1, 0.01]),
+        vf_coef=np.array([0.5, 0.25, 1.0]),
+        max_grad_norm=np.array([0.5, 40.0, 0.1]),
+        normalize_advantage=True,
+    )
+    optimizers = [StackedRMSprop(stack, alpha=0.99, eps=0.1) for stack in (portable, fused)]
+    for _ in range(4):  # RMSprop's average matters from the second step on
+        stats = [
+            a2c_update(s, o, data, settings)
+            for s, o in zip((portable, fused), optimizers, strict=True)
+        ]
+        for key, value in stats[0].values.items():
+            np.testing.assert_allclose(stats[1].values[key], value, rtol=1e-4, atol=1e-7)
+    torch.testing.assert_close(fused.theta, portable.theta, rtol=0, atol=2e-6)
+    torch.testing.assert_close(optimizers[1].square_avg, optimizers[0].square_avg)
+
+
+@pytest.mark.parametrize("critic_dim", [None, C], ids=["shared-input", "critic-input"])
+def test_fused_clipping_scales_each_run_by_its_own_norm(critic_dim: int | None):
+    portable, fused = twin_stacks(critic_dim)
+    torch.manual_seed(4)
+    portable.grad.normal_(0, 0.1)
+    for block in portable.run_blocks(portable.grad):
+        block[:, 1] *= 1e-3  # run 1 stays below its bound: left exactly as it is
+    fused.grad.copy_(portable.grad)
+    original = portable.grad.clone()
+    max_norm = torch.tensor([0.5, 0.5, 2.0])
+    norms = [stack.clip_grad_norm(max_norm) for stack in (portable, fused)]
+    torch.testing.assert_close(norms[1], norms[0])
+    torch.testing.assert_close(fused.grad, portable.grad, rtol=1e-5, atol=1e-9)
+    after = torch.stack([
+        sum((block[:, s] ** 2).sum() for block in fused.run_blocks(fused.grad)) ** 0.5
+        for s in range(S)
+    ])  # fmt: skip
+    torch.testing.assert_close(after, torch.minimum(norms[0], max_norm), rtol=1e-5, atol=0)
+    for block, before in zip(fused.run_blocks(fused.grad), fused.run_blocks(original), strict=True):
+        assert torch.equal(block[:, 1], before[:, 1])
