@@ -128,3 +128,29 @@ def test_fused_clipping_scales_each_run_by_its_own_norm(critic_dim: int | None):
     torch.testing.assert_close(after, torch.minimum(norms[0], max_norm), rtol=1e-5, atol=0)
     for block, before in zip(fused.run_blocks(fused.grad), fused.run_blocks(original), strict=True):
         assert torch.equal(block[:, 1], before[:, 1])
+
+
+def test_load_compiles_every_signature_the_updates_use():
+    """fused.load (what a sweep's forkserver runs once) covers the argument types of real
+    updates: a batch forked after it compiles and loads nothing more."""
+    from crop_marl.rl import fused as loops
+
+    loops.load()
+    kernels = [loops.ppo_minibatch_grads, loops.a2c_grads, loops.clip_grad_norms]
+    kernels.append(loops.rmsprop_step)
+    before = [len(k.signatures) for k in kernels]
+    for critic_dim in (None, C):
+        _, stack = twin_stacks(critic_dim)
+        data = rollout(100, critic_dim)  # minibatches of 32 and a last one of 4
+        settings = PPOSettings(
+            lr=np.full(S, 3e-4), clip_range=np.full(S, 0.2), ent_coef=np.full(S, 0.01),
+            vf_coef=np.full(S, 0.5), max_grad_norm=np.full(S, 0.5), n_epochs=1, batch_size=32,
+        )  # fmt: skip
+        perms = np.stack([np.arange(100)] * S)[None]
+        ppo_update(stack, StackedAdam(stack, 1e-5, (0.9, 0.999)), data, settings, perms)
+        a2c = A2CSettings(
+            lr=np.full(S, 7e-4), ent_coef=np.zeros(S), vf_coef=np.full(S, 0.5),
+            max_grad_norm=np.full(S, 0.5),
+        )  # fmt: skip
+        a2c_update(stack, StackedRMSprop(stack, 0.99, 1e-5), rollout(20, critic_dim), a2c)
+    assert [len(k.signatures) for k in kernels] == before

@@ -182,12 +182,13 @@ def context(start: bool = False) -> Any:
         ctx = multiprocessing.get_context("forkserver")
         # imported once in the server; every worker forked from it starts without the seconds-long
         # import; torch._dynamo is imported by every run's first Adam step unless preloaded here
-        # (bench keys sweep_seconds.1 and .2)
+        # (bench keys sweep_seconds.1 and .2); numba's compiler is set up once (fused_preload)
         ctx.set_forkserver_preload(
             [
                 "crop_marl.experiments.sweep",
                 "crop_marl.rl.train",
                 "crop_marl.rl.batched",
+                "crop_marl.rl.fused_preload",
                 "torch._dynamo",
             ]
         )

@@ -278,4 +278,36 @@ def rmsprop_step(
                     p[j] -= step * g[j] / (np.float32(math.sqrt(avg[j])) + eps)
 
 
-__all__ = ["a2c_grads", "clip_grad_norms", "ppo_minibatch_grads", "rmsprop_step"]
+def load() -> None:
+    """Compile (or load from numba's cache) every loop for the argument types the updates pass.
+
+    The first loop a process loads also sets up numba's compiler (about 1.3 s); a sweep's
+    forkserver calls this once (:mod:`crop_marl.rl.fused_preload`), so that each batch forked
+    from it starts with both done."""
+    S, A, n, N = 1, 2, 2, 4
+    f32, i64 = np.float32, np.int64
+    heads, dout = np.zeros((2 * S, A, n), f32), np.zeros((2 * S, n, A), f32)
+    samples = np.zeros((S, N), f32)
+    actions, per_run = np.zeros((S, N), i64), np.ones(S, f32)
+    args = (heads, actions, samples, samples, samples, 0, per_run, per_run, per_run, f32(-0.5))
+    logged = np.zeros((5, 2, S, n), f32)
+    for logs in (logged[:, 0], logged[:, 0].copy()):  # a minibatch's row of the epoch's, or its own
+        ppo_minibatch_grads(*args, per_run, True, dout, logs)
+    heads_all, dout_all = np.zeros((2 * S, A, N), f32), np.zeros((2 * S, N, A), f32)
+    a2c_grads(
+        heads_all,
+        actions,
+        samples,
+        samples,
+        per_run,
+        per_run,
+        True,
+        dout_all,
+        np.zeros((3, S), f32),
+    )
+    theta, blocks = np.zeros(4, f32), np.array([[0, 1, 4]], dtype=i64)
+    clip_grad_norms(theta.copy(), blocks, per_run, np.zeros(S, f32))
+    rmsprop_step(theta, theta.copy(), theta.copy(), blocks, per_run, f32(0.99), f32(1e-5))
+
+
+__all__ = ["a2c_grads", "clip_grad_norms", "load", "ppo_minibatch_grads", "rmsprop_step"]
