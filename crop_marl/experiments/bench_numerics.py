@@ -83,6 +83,12 @@ def measure(setting: str, budget: Budget) -> dict[str, Any]:
     figures: dict[str, Any] = {"bmm_us": _time_product(max(20, budget.train_steps // 16))}
     if setting in TRAINED:
         deterministic = "portable" if setting == "portable" else "off"
+        if deterministic == "off":
+            from ..rl import fused
+
+            # numba's setup and cache load, once a process (about 1.3 s: a sweep's forkserver
+            # does it once for all its batches), is not the trainer's rate
+            fused.load()
         figures["steps_per_second"] = batched_sample(8, budget, deterministic=deterministic)[0]
     figures["cpu_capability"] = torch.backends.cpu.get_cpu_capability()
     figures["environment"] = {k: os.environ.get(k) for k in PORTABLE_ENV}
