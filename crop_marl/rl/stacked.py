@@ -828,6 +828,7 @@ def ppo_update(
         n: (vf2 / n, _constant(-1.0 / n, device), ent / n)
         for n in {b.stop - b.start for b in batches}
     }
+    fused_epochs = _FusedEpochs(model, optimizer, settings, data) if model.fused else None
     for epoch in range(settings.n_epochs):
         perm = torch.as_tensor(permutations[epoch], device=device)
         rows = perm + offsets  # (S, N) each sample's row in data.obs viewed (S·N, D + 1)
@@ -837,9 +838,8 @@ def ppo_update(
         adv = torch.gather(data.advantages, 1, perm)
         if settings.normalize_advantage:
             adv = _normalized(adv, batches)
-        if model.fused:
-            samples = (actions, old_log_prob, returns, adv)
-            _ppo_epoch_fused(model, optimizer, settings, data, rows, samples, logs[:, epoch])
+        if fused_epochs is not None:
+            fused_epochs.epoch(rows, (actions, old_log_prob, returns, adv), logs[:, epoch])
             continue
         obs = data.obs.view(S * N, -1).index_select(0, rows.view(-1)).view(S, N, -1)
         critic_obs = None
@@ -914,60 +914,76 @@ def ppo_update(
     return UpdateStats(stats)
 
 
-def _ppo_epoch_fused(
-    model: StackedActorCritic,
-    optimizer: StackedAdam,
-    settings: PPOSettings,
-    data: Rollout,
-    rows: torch.Tensor,
-    samples: tuple[torch.Tensor, ...],
-    logs: torch.Tensor,
-) -> None:
-    """One epoch of :func:`ppo_update` with the minibatch's elementwise work in one
-    :func:`~crop_marl.rl.fused.ppo_minibatch_grads` call (CPU stacks with ``fused``).
+class _FusedEpochs:
+    """The epochs of :func:`ppo_update` with each minibatch's elementwise work in one
+    :func:`~crop_marl.rl.fused.ppo_minibatch_grads` call (CPU stacks with ``fused``): the
+    settings as the loops take them and the minibatch buffers, made once per update.
 
-    Args:
-        rows: (S, N) the epoch's order: the rows of ``data.obs`` viewed (S·N, D + 1). Each
-            minibatch's observations are gathered as it comes, into a buffer kept for the
-            epoch (a gathered epoch of a 121-cell observation is 32 MB at 8 runs: written and
-            read back from memory, where a minibatch's stays in the cache for its product).
-        samples: (S, N) each, in that order: actions, old log-probabilities, returns,
-            advantages (normalised per minibatch where the settings say).
-        logs: (5, minibatches, S, batch size) written: the figures
-            :func:`~crop_marl.rl.fused.ppo_minibatch_grads` logs per sample (a last, shorter
-            minibatch's row holds their means).
+    Each minibatch's observations are gathered as it comes, into a buffer kept for the update (a
+    gathered epoch of a 121-cell observation is 32 MB at 8 runs: written and read back from
+    memory, where a minibatch's stays in the cache for its product).
     """
-    S, size = model.S, settings.batch_size
-    arrays = [t.numpy() for t in samples]
-    clip = np.asarray(settings.clip_range, dtype=np.float64)
-    low, high = (1 - clip).astype(np.float32), (1 + clip).astype(np.float32)
-    vf2 = (2 * np.asarray(settings.vf_coef, dtype=np.float64)).astype(np.float32)
-    ent = np.asarray(settings.ent_coef, dtype=np.float32)
-    with_entropy = bool(np.any(ent != 0))
-    max_norm = torch.as_tensor(settings.max_grad_norm, dtype=torch.float32)
-    log_array = logs.numpy()
-    sources = [t.view(-1, t.shape[-1]) for t in (data.obs, data.critic_obs) if t is not None]
-    buffers: dict[int, list[torch.Tensor]] = {}
-    for k, chunk in enumerate(rows.split(size, 1)):
-        n = chunk.shape[1]
-        if n not in buffers:
-            buffers[n] = [torch.empty(S, n, t.shape[-1]) for t in sources]
-        index = chunk.reshape(-1)
-        for source, buffer in zip(sources, buffers[n], strict=True):
-            torch.index_select(source, 0, index, out=buffer.view(S * n, -1))
-        x, xc = buffers[n][0], (buffers[n][1] if len(sources) > 1 else None)
-        model.forward(x, xc)
-        heads, dout = model.output_arrays(n)
-        out = log_array[:, k] if n == size else np.empty((5, S, n), dtype=np.float32)
-        fused.ppo_minibatch_grads(
-            heads, *arrays, k * size, low, high, vf2 / n, np.float32(-1.0 / n), ent / n,
-            with_entropy, dout, out,
-        )  # fmt: skip
-        model.backward_from_output_grad(x, xc)
-        model.clip_grad_norm(max_norm)
-        optimizer.step(settings.lr)
-        if n != size:  # a last, shorter minibatch: its means, spread over a row
-            log_array[:, k] = out.mean(-1, keepdims=True)
+
+    def __init__(
+        self,
+        model: StackedActorCritic,
+        optimizer: StackedAdam,
+        settings: PPOSettings,
+        data: Rollout,
+    ):
+        self.model, self.optimizer, self.settings = model, optimizer, settings
+        clip = np.asarray(settings.clip_range, dtype=np.float64)
+        self.low, self.high = (1 - clip).astype(np.float32), (1 + clip).astype(np.float32)
+        self.vf2 = (2 * np.asarray(settings.vf_coef, dtype=np.float64)).astype(np.float32)
+        self.ent = np.asarray(settings.ent_coef, dtype=np.float32)
+        self.with_entropy = bool(np.any(self.ent != 0))
+        self.max_norm = torch.as_tensor(settings.max_grad_norm, dtype=torch.float32)
+        self.sources = [
+            t.view(-1, t.shape[-1]) for t in (data.obs, data.critic_obs) if t is not None
+        ]
+        self.buffers: dict[int, list[torch.Tensor]] = {}
+
+    def _inputs(self, index: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The (S, n, D + 1) observations (and critic inputs) of the rows ``index`` (S·n,)."""
+        buffers = self.buffers.get(n)
+        if buffers is None:
+            buffers = [torch.empty(self.model.S, n, t.shape[-1]) for t in self.sources]
+            self.buffers[n] = buffers
+        for source, buffer in zip(self.sources, buffers, strict=True):
+            torch.index_select(source, 0, index, out=buffer.view(-1, source.shape[-1]))
+        return buffers[0], (buffers[1] if len(buffers) > 1 else None)
+
+    def epoch(
+        self, rows: torch.Tensor, samples: tuple[torch.Tensor, ...], logs: torch.Tensor
+    ) -> None:
+        """One epoch.
+
+        Args:
+            rows: (S, N) the epoch's order: the rows of ``data.obs`` viewed (S·N, D + 1).
+            samples: (S, N) each, in that order: actions, old log-probabilities, returns,
+                advantages (normalised per minibatch where the settings say).
+            logs: (5, minibatches, S, batch size) written: the figures
+                :func:`~crop_marl.rl.fused.ppo_minibatch_grads` logs per sample (a last,
+                shorter minibatch's row holds their means).
+        """
+        model, size = self.model, self.settings.batch_size
+        arrays = [t.numpy() for t in samples]
+        log_array = logs.numpy()
+        for k, chunk in enumerate(rows.split(size, 1)):
+            n = chunk.shape[1]
+            x, xc = self._inputs(chunk.reshape(-1), n)
+            model.forward(x, xc)
+            heads, dout = model.output_arrays(n)
+            out = log_array[:, k] if n == size else np.empty((5, model.S, n), dtype=np.float32)
+            fused.ppo_minibatch_grads(
+                heads, *arrays, k * size, self.low, self.high, self.vf2 / n, np.float32(-1.0 / n),
+                self.ent / n, self.with_entropy, dout, out,
+            )  # fmt: skip
+            model.backward_from_output_grad(x, xc)
+            model.clip_grad_norm(self.max_norm)
+            self.optimizer.step(self.settings.lr)
+            if n != size:  # a last, shorter minibatch: its means, spread over a row
+                log_array[:, k] = out.mean(-1, keepdims=True)
 
 
 @dataclass
