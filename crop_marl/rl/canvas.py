@@ -8,7 +8,8 @@ numpy operations (the engine's one-agent rule, ``GridWorld._step_one``): the mov
 lands on, the reward and whether the episode ends. Observations are read by fancy indexing —
 Radius and Action: a window of offsets around each position; Full: the grid with the agent drawn
 in; RAD: that grid augmented, every copy's eight draws from its own generator
-(:func:`~crop_marl.gridworld.augment.augment_batch`) — or, for other types (e.g. Object),
+(:func:`~crop_marl.gridworld.augment.augment_batch`'s, as one compiled loop of
+:mod:`crop_marl.rl.fused_rollout`) — or, for other types (e.g. Object),
 through a (layout, cell) → observation memo.
 
 Resets are the caller's: it draws the layout and start as the copy's own env would (its
@@ -25,7 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..gridworld.augment import Rad, augment_drawn, draws
+from ..gridworld.augment import FILL, Rad, draws
 from ..gridworld.core import GridCore
 from ..gridworld.crop import Action, Full, Radius
 from ..gridworld.grid import (
@@ -40,6 +41,7 @@ from ..gridworld.grid import (
     WALL,
 )
 from ..gridworld.observation_type import ObservationType
+from . import fused_rollout
 
 _DR = np.array([m[0] for m in MOVES], dtype=np.int64)
 _DC = np.array([m[1] for m in MOVES], dtype=np.int64)
@@ -237,12 +239,20 @@ class Canvases:
                     raise ValueError(
                         "a draws table holds the observations after steps, not a reset's"
                     )
-                return augment_drawn(out, self._draws[which, steps - 1], self._rad_plan)
+                return self._augment(out, self._draws[which, steps - 1])
             rngs = self.rngs if copies is None else [self.rngs[k] for k in copies.tolist()]
-            return augment_drawn(out, draws(rngs), self._rad_plan)
+            return self._augment(out, draws(rngs))
         out = np.empty((n, *self.obs_shape), dtype=self.dtype)
         for i, k in enumerate(range(self.C) if copies is None else copies.tolist()):
             out[i] = self._memo_observe(k)
+        return out
+
+    def _augment(self, grids: NDArray[np.int8], u: NDArray[np.float64]) -> NDArray[np.int8]:
+        """RAD's augmentation of ``grids`` (n, rows, cols) by the draws ``u`` (n, 8):
+        :func:`~crop_marl.gridworld.augment.augment_drawn` as one compiled loop (the same bits)."""
+        ch, cw, h0, hn, w0, wn, _ = self._rad_plan
+        out = np.empty_like(grids)
+        fused_rollout.augment_into(grids, u, out, (ch, cw), (h0, w0), (hn, wn), FILL)
         return out
 
     def _memo_observe(self, k: int) -> NDArray[Any]:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from . import fused_rollout
 from .stacked import StackedActorCritic
 
 
@@ -46,8 +47,6 @@ class RolloutPolicy:
         self._h1 = np.ones((2 * S, n, H + 1), dtype=np.float32)  # last column: the bias input
         self._pre2 = np.empty((2 * S, n, H), dtype=np.float32)
         self._h2 = np.ones((2 * S, n, H + 1), dtype=np.float32)
-        self._out = np.empty((2 * S, n, A), dtype=np.float32)
-        self._runs, self._slots = np.arange(S)[:, None], np.arange(n)[None, :]
 
     def act(
         self,
@@ -82,15 +81,11 @@ class RolloutPolicy:
             np.tanh(pre_vf, out=self._h1[S:, :, :H])
         np.matmul(self._h1, self.w2, out=self._pre2)
         np.tanh(self._pre2, out=self._h2[..., :H])
-        np.matmul(self._h2, self.w3, out=self._out)
-        logits, values = self._out[:S], self._out[S:, :, 0].copy()
-        shifted = logits - logits.max(-1, keepdims=True)
-        log_softmax = shifted - np.log(np.exp(shifted).sum(-1, keepdims=True))
-        cdf = np.exp(log_softmax).cumsum(-1)
-        actions = (cdf <= uniforms[..., None]).sum(-1)
-        np.minimum(actions, self.A - 1, out=actions)
-        log_probs = log_softmax[self._runs, self._slots, actions]  # (take_along_axis: 5× slower)
-        return actions.astype(np.int64, copy=False), log_probs, values
+        actions = np.empty((S, self.n), dtype=np.int64)
+        log_probs = np.empty((S, self.n), dtype=np.float32)
+        values = np.empty((S, self.n), dtype=np.float32)
+        fused_rollout.sample_heads(self._h2, self.w3, uniforms, actions, log_probs, values)
+        return actions, log_probs, values
 
 
 __all__ = ["RolloutPolicy"]
