@@ -154,3 +154,36 @@ def test_load_compiles_every_signature_the_updates_use():
         )  # fmt: skip
         a2c_update(stack, StackedRMSprop(stack, 0.99, 1e-5), rollout(20, critic_dim), a2c)
     assert [len(k.signatures) for k in kernels] == before
+
+
+def test_tanh_rows_is_tanh_to_a_few_float32_ulps():
+    """The rational tanh: within 3.4e-7 of float64 tanh everywhere (6 float32 ulps of 1), never
+    beyond ±1, odd, within an ulp of ±1 beyond the clamp, nan kept nan (a diverged run must not
+    look saturated), and the bias column of the rows out left as it was."""
+    from crop_marl.rl import fused as loops
+
+    grid = np.geomspace(1e-30, 40, 100_000)
+    x = np.concatenate([np.linspace(-12, 12, 400_000), grid, -grid, [0.0, 9.0, 1e6]])
+    width = 64
+    x = np.concatenate([x, np.zeros(-len(x) % (2 * width))]).astype(np.float32)
+    src = x.reshape(-1, 2 * width)  # K = 2 blocks of 64 columns
+    dst = np.full((2, len(src), width + 1), 7.0, dtype=np.float32)
+    loops.tanh_rows(src, dst)
+    got = np.concatenate([dst[0, :, :width], dst[1, :, :width]], 1).reshape(-1)
+    assert (dst[:, :, width] == 7.0).all()
+    exact = np.tanh(x.astype(np.float64))
+    assert np.abs(got - exact).max() <= 3.4e-7
+    assert np.abs(got).max() == 1.0
+    tiny = (np.abs(x) < 1e-3) & (x != 0)
+    assert (np.abs(got[tiny] - exact[tiny]) <= 3e-7 * np.abs(exact[tiny])).all()  # relative
+    beyond = np.abs(x) >= 9.0  # tanh(9) is 1 − 3e-8: 1 or the float32 just below it
+    assert (np.abs(got[beyond] - np.sign(x[beyond])) <= 6e-8).all()
+    assert (got[x == 0] == 0).all()
+    flipped = np.full_like(dst, 7.0)
+    loops.tanh_rows(-src, flipped)
+    np.testing.assert_array_equal(flipped[:, :, :width], -dst[:, :, :width])
+    special = np.array([[np.nan, np.inf, -np.inf, -0.0]], dtype=np.float32)
+    out = np.zeros((1, 1, 5), dtype=np.float32)
+    loops.tanh_rows(special, out)
+    assert np.isnan(out[0, 0, 0]) and out[0, 0, 3] == 0.0
+    np.testing.assert_allclose(out[0, 0, 1:3], [1.0, -1.0], rtol=0, atol=6e-8)

@@ -99,10 +99,18 @@ def test_load_compiles_every_signature_a_batch_uses(tmp_path):
 
     configs = [
         RunConfig(
-            env="Mazes7", observation="rad", seed=seed, steps=256, n_envs=2,
-            hyperparams={"n_steps": 64, "batch_size": 64, "n_epochs": 1}, trainer="batched",
-            vec="native", eval_envs=["Maze7"], eval_every=128, eval_episodes=2,
-        )  # fmt: skip
+            env="Mazes7",
+            observation="rad",
+            seed=seed,
+            steps=256,
+            n_envs=2,
+            hyperparams={"n_steps": 64, "batch_size": 64, "n_epochs": 1},
+            trainer="batched",
+            vec="native",
+            eval_envs=["Maze7"],
+            eval_every=128,
+            eval_episodes=2,
+        )
         for seed in range(2)
     ]
     with pytest.MonkeyPatch.context() as patch:

@@ -203,7 +203,10 @@ def test_ppo_update_matches_sb3_train(
     np.random.seed(PERM_SEED)  # noqa: NPY002 - SB3's shuffle draws from the global generator
     model.train()
     assert_moved(before, model, by=100 * 2e-6)
-    assert_same_parameters(stack, 0, model, atol=2e-6)
+    # after SB3's 1,280 default minibatch steps the parameters drift from SB3's by 1.2e-6
+    # (portable, and native before its rational tanh) and 2.7e-6 (native: fused.tanh_rows is
+    # within 3.4e-7 of tanh, torch's within 3e-8)
+    assert_same_parameters(stack, 0, model, atol=4e-6 if native_kernels else 2e-6)
     # the optimizer state too (what model.zip saves)
     ours = optimizer.sb3_state(0, model.policy, model.learning_rate)
     theirs = model.policy.optimizer.state_dict()

@@ -16,6 +16,9 @@ torch's bits (``native_kernels``) do each of the two in one pass here:
 - :func:`rmsprop_step`: A2C's optimizer step in one pass, with a learning rate per run (torch's
   takes four passes, and its square root is several times slower than a vectorised one; Adam
   stays torch's fused kernel, which a loop here does not beat).
+- :func:`tanh_rows`: the hidden layers' tanh as a rational function that vectorises, in the
+  forward passes of the update, the rollout and the evaluations (about 0.65 of the time of the
+  portable path's 2σ(2x) − 1 in torch, a quarter of numpy's tanh).
 
 They compute what the torch ops compute, in float32, in another order: a run's numbers agree with
 the torch path's to float32 rounding (tests/test_stacked.py checks both against SB3). The loops
@@ -34,6 +37,53 @@ from numpy.typing import NDArray
 # error_model="numpy": a division by zero gives inf or nan, as in torch, instead of raising
 # (numba's default checks every division, which keeps its loops from vectorising)
 _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+
+
+# tanh(x) ≈ x·P(u)/Q(u), u = x²/81, P(0) = Q(0) = 1, for |x| ≤ 9 (beyond, tanh is within 2.4e-8 of
+# ±1): a rational fit minimising the largest absolute error (tools/fit_tanh.py derives it; 2.0e-8 in
+# float64). Evaluated in float32 it is within 3.4e-7 of tanh (6 ulps of 1; 2σ(2x) − 1,
+# stacked.tanh_into, is within 2.4e-7), its mean error over N(0, 1) inputs 2.7e-8 (2σ(2x) − 1:
+# 3.4e-8) with no bias to either side, and it is only multiplications, additions and one division,
+# which LLVM vectorises: 65k values in about 48 µs against 75 µs for torch's 2σ(2x) − 1 and 200 µs
+# for numpy's tanh; numba's math.tanh calls the C library's tanhf one value at a time.
+_TANH_CLAMP, _TANH_SCALE = np.float32(9.0), np.float32(1 / 81)
+_P1, _P2, _P3, _P4 = (np.float32(v) for v in (
+    10.838074221126451, 22.92927159819159, 10.945814277354529, 0.574182585893355,
+))  # fmt: skip
+_Q1, _Q2, _Q3, _Q4 = (np.float32(v) for v in (
+    37.83806134145302, 169.75856928949392, 174.54353367527244, 33.44592403001722,
+))  # fmt: skip
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _tanh(x: np.float32) -> np.float32:
+    a = min(abs(x), _TANH_CLAMP)  # nan stays nan (numba's min keeps its first argument's)
+    u = a * a * _TANH_SCALE
+    num = (((_P4 * u + _P3) * u + _P2) * u + _P1) * u + np.float32(1.0)
+    den = (((_Q4 * u + _Q3) * u + _Q2) * u + _Q1) * u + np.float32(1.0)
+    # near the clamp the float32 evaluation rounds up to 1 + 1 ulp: tanh never leaves [-1, 1]
+    return np.float32(math.copysign(min(a * num / den, np.float32(1.0)), x))
+
+
+@_jit
+def tanh_rows(src: NDArray[np.float32], dst: NDArray[np.float32]) -> None:
+    """tanh of K blocks of columns into K arrays of rows: ``dst[k, r, :H] = tanh(src[r, kH :
+    (k + 1)H])`` with H = src's width / K (dst's last column, the next layer's bias input, is
+    left as it is).
+
+    Args:
+        src: (R, K·H) pre-activations, C-contiguous (a stack's first-layer product holds both
+            nets' halves side by side: K = 2).
+        dst: (K, R, W ≥ H) written, C-contiguous.
+    """
+    R, width = src.shape
+    K = dst.shape[0]
+    H = width // K
+    for r in range(R):
+        for k in range(K):
+            row, out = src[r, k * H : (k + 1) * H], dst[k, r, :H]
+            for j in range(H):
+                out[j] = _tanh(row[j])
 
 
 @_jit
@@ -308,6 +358,14 @@ def load() -> None:
     theta, blocks = np.zeros(4, f32), np.array([[0, 1, 4]], dtype=i64)
     clip_grad_norms(theta.copy(), blocks, per_run, np.zeros(S, f32))
     rmsprop_step(theta, theta.copy(), theta.copy(), blocks, per_run, f32(0.99), f32(1e-5))
+    tanh_rows(np.zeros((1, 2), f32), np.ones((2, 1, 2), f32))
 
 
-__all__ = ["a2c_grads", "clip_grad_norms", "load", "ppo_minibatch_grads", "rmsprop_step"]
+__all__ = [
+    "a2c_grads",
+    "clip_grad_norms",
+    "load",
+    "ppo_minibatch_grads",
+    "rmsprop_step",
+    "tanh_rows",
+]

@@ -1,4 +1,4 @@
-"""A rollout step's small per-slot work as compiled loops (numba), for the batched trainer on the CPU.
+"""A rollout step's per-slot work as compiled loops (numba), for the batched trainer on the CPU.
 
 Each step of a batched rollout does, for every slot (run × env copy), work of a few dozen values
 in numpy calls that cost their dispatch, not their arithmetic (1-5 µs a call, a dozen calls):

@@ -13,11 +13,11 @@ episode ``e`` resets with ``seed + e`` (starts memoised, since every evaluation 
 the policy sees the job's observations in the same order (episodes going on, then those begun),
 and a sampled job draws from a torch generator of its own seeded with ``seed`` (``run_episodes``
 seeds torch's global one the same way) exactly what ``torch.multinomial`` would draw from it. So
-the outcomes are ``run_episodes``'s up to rounding: the stacked products and tanh (as the
-update computes it, 2σ(2x) − 1) differ from SB3's layers by float32 ulps, and a draw that close
-to a tie can take the neighbouring action (tests/test_joint_eval.py). The batched trainer plays
-jobs this way where its rollouts run in numpy (``deterministic = "off"`` on the CPU); portable
-runs keep ``run_episodes``, whose bits are SB3's layers'.
+the outcomes are ``run_episodes``'s up to rounding: the stacked products and tanh (as the update
+computes it, :func:`crop_marl.rl.fused.tanh_rows`) differ from SB3's layers by float32 ulps, and a
+draw that close to a tie can take the neighbouring action (tests/test_joint_eval.py). The batched
+trainer plays jobs this way where its rollouts run in numpy (``deterministic = "off"`` on the CPU);
+portable runs keep ``run_episodes``, whose bits are SB3's layers'.
 """
 
 from __future__ import annotations
@@ -32,9 +32,9 @@ from numpy.typing import NDArray
 from ..gridworld.augment import Rad
 from ..gridworld.core import GridCore
 from ..gridworld.grid import GOAL, HOLE
+from . import fused
 from .canvas import REWARD_ON, Canvases, arrays_fit
 from .evaluate import MAX_PARALLEL, EvalResult, eval_cores, options_key, start_episode
-from .stacked import tanh_into
 
 
 @dataclass(frozen=True)
@@ -92,12 +92,12 @@ class StackedActors:
 
 
 def _tanh_with_ones(pre: torch.Tensor) -> torch.Tensor:
-    """tanh of (S, n, H) (``pre`` a temporary), with a last column of ones (the next layer's
-    bias input), as the update's forward pass computes it
-    (:func:`~crop_marl.rl.stacked.tanh_into`)."""
-    out = torch.ones((*pre.shape[:-1], pre.shape[-1] + 1))
-    tanh_into(pre, out=out[..., :-1])
-    return out
+    """tanh of (S, n, H), with a last column of ones (the next layer's bias input), as the
+    update's forward pass computes it (:func:`crop_marl.rl.fused.tanh_rows`)."""
+    S, n, H = pre.shape
+    out = np.ones((1, S * n, H + 1), dtype=np.float32)
+    fused.tanh_rows(pre.numpy().reshape(S * n, H), out)
+    return torch.from_numpy(out.reshape(S, n, H + 1))
 
 
 def jobs_fit(jobs: list[EvalJob]) -> bool:

@@ -10,6 +10,10 @@ dispatcher, no autograd bookkeeping), so on the CPU
 the stack's ``theta`` (the optimizer updates them in place, so the views stay current) and writing
 into preallocated buffers.
 
+The tanh and the heads' draw are compiled loops (:func:`crop_marl.rl.fused.tanh_rows`, the one the
+stack's own forward pass takes on the CPU, and :func:`crop_marl.rl.fused_rollout.sample_heads`):
+numpy's tanh costs about 3 ns a value here, a dozen numpy calls drew the actions.
+
 The arithmetic is torch's up to rounding: numpy's BLAS sums the products in its own order, so
 logits and values differ from :meth:`~crop_marl.rl.stacked.StackedActorCritic.forward`'s by a few
 float32 ulps (tests/test_batched_rollout.py bounds it), and a draw whose uniform lies within that
@@ -21,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from . import fused_rollout
+from . import fused, fused_rollout
 from .stacked import StackedActorCritic
 
 
@@ -47,6 +51,12 @@ class RolloutPolicy:
         self._h1 = np.ones((2 * S, n, H + 1), dtype=np.float32)  # last column: the bias input
         self._pre2 = np.empty((2 * S, n, H), dtype=np.float32)
         self._h2 = np.ones((2 * S, n, H + 1), dtype=np.float32)
+        # fused.tanh_rows's (rows in, rows out), as in the stack's own forward pass
+        if self.w1v is None:
+            self._tanh1 = (self._pre1.reshape(S * n, 2 * H), self._h1.reshape(2, S * n, H + 1))
+        else:
+            self._tanh1 = (self._pre1.reshape(2 * S * n, H), self._h1.reshape(1, 2 * S * n, H + 1))
+        self._tanh2 = (self._pre2.reshape(2 * S * n, H), self._h2.reshape(1, 2 * S * n, H + 1))
 
     def act(
         self,
@@ -66,21 +76,17 @@ class RolloutPolicy:
         Returns:
             actions (S, n) int64, log_probs (S, n) and values (S, n) float32 (fresh arrays).
         """
-        S, H = self.S, self.H
+        S = self.S
         if self.w1v is None:
             np.matmul(x, self.w1, out=self._pre1)  # (S, n, 2H): both nets' first layers
-            np.tanh(self._pre1[..., :H], out=self._h1[:S, :, :H])
-            np.tanh(self._pre1[..., H:], out=self._h1[S:, :, :H])
         else:
             if critic_x is None:
                 raise ValueError("this stack's critic reads an input of its own: pass critic_x")
-            pre_pi, pre_vf = self._pre1[0], self._pre1[1]  # (S, n, H) each
-            np.matmul(x, self.w1, out=pre_pi)
-            np.tanh(pre_pi, out=self._h1[:S, :, :H])
-            np.matmul(critic_x, self.w1v, out=pre_vf)
-            np.tanh(pre_vf, out=self._h1[S:, :, :H])
+            np.matmul(x, self.w1, out=self._pre1[0])  # (S, n, H) each
+            np.matmul(critic_x, self.w1v, out=self._pre1[1])
+        fused.tanh_rows(*self._tanh1)
         np.matmul(self._h1, self.w2, out=self._pre2)
-        np.tanh(self._pre2, out=self._h2[..., :H])
+        fused.tanh_rows(*self._tanh2)
         actions = np.empty((S, self.n), dtype=np.int64)
         log_probs = np.empty((S, self.n), dtype=np.float32)
         values = np.empty((S, self.n), dtype=np.float32)

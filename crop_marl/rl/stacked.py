@@ -88,10 +88,11 @@ class StackedActorCritic:
             ``tanh_backward`` kernel (one pass, against a product and an ``addcmul``) and the
             updates' log-softmax runs along the heads' own (S, A, n) layout (one kernel, against
             a logsumexp over a strided last dim). On the CPU (:attr:`fused`) the updates'
-            elementwise work between the products (the losses' gradients, the logged figures,
-            the gradient clipping, RMSprop's step) runs instead as the compiled loops of
-            :mod:`crop_marl.rl.fused`, one call each. Each agrees with the portable path to
-            float32 rounding, so a run's numbers are the same up to rounding, not the same bits.
+            elementwise work between the products (the hidden layers' tanh, the losses'
+            gradients, the logged figures, the gradient clipping, RMSprop's step) runs instead
+            as the compiled loops of :mod:`crop_marl.rl.fused`, one call each. Each agrees with
+            the portable path to float32 rounding, so a run's numbers are the same up to
+            rounding, not the same bits.
 
     Parameters start at zero: load each run's from an SB3 policy with :meth:`load_sb3`.
     """
@@ -315,6 +316,25 @@ class StackedActorCritic:
                 }
             if self.fused:
                 bufs["heads_array"], bufs["dout_array"] = heads.numpy(), dout.numpy()
+                # the tanh loops' (rows in, rows out): the first layers' product, each net's half
+                # a block of H columns (K = 2), or with a critic input of its own the two
+                # products stacked (K = 1); the second layers' (K = 1)
+                if self.C is None:
+                    bufs["tanh1"] = (
+                        pre1.numpy().reshape(S * n, 2 * H),
+                        h1.numpy().reshape(2, S * n, H + 1),
+                    )
+                else:
+                    with torch.inference_mode(False):
+                        bufs["pre1_split"] = torch.empty(2, S, n, H, device=dev)
+                    bufs["tanh1"] = (
+                        bufs["pre1_split"].numpy().reshape(2 * S * n, H),
+                        h1.numpy().reshape(1, 2 * S * n, H + 1),
+                    )
+                bufs["tanh2"] = (
+                    bufs["pre2"].numpy().reshape(2 * S * n, H),
+                    h2.numpy().reshape(1, 2 * S * n, H + 1),
+                )
             self._buffers[n] = bufs
         return bufs
 
@@ -349,6 +369,8 @@ class StackedActorCritic:
             of the same ``n`` overwrites.
         """
         bufs = self._scratch(x.shape[1])
+        if self.fused:
+            return self._forward_fused(bufs, x, critic_x)
         h1_tanh = bufs["h1_tanh"]
         # the products doubled in the GEMM (alpha = 2: exact, the bits of a product times 2),
         # tanh as 2σ(2x) − 1 (tanh_into)
@@ -365,6 +387,22 @@ class StackedActorCritic:
         tanh_of_doubled(pre2, out=bufs["h2_tanh"])
         # the heads' product transposed, (2S, A, n): with A columns MKL is several times slower
         # than with A rows (bench: 95 → 34 µs at 8 runs × 64)
+        torch.bmm(self._w3_T, bufs["h2_T"], out=bufs["heads"])
+        return bufs["logits"], bufs["values"]
+
+    def _forward_fused(
+        self, bufs: dict[str, Any], x: torch.Tensor, critic_x: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`forward` with :mod:`crop_marl.rl.fused`'s tanh (:attr:`fused` stacks)."""
+        if self.C is None:
+            torch.bmm(x, self.w1, out=bufs["pre1"])
+        else:
+            split = bufs["pre1_split"]
+            torch.bmm(x, self.w1, out=split[0])
+            torch.bmm(self._critic_input(x, critic_x), self.w1v, out=split[1])
+        fused.tanh_rows(*bufs["tanh1"])
+        torch.bmm(bufs["h1_nets"], self.w2, out=bufs["pre2"])
+        fused.tanh_rows(*bufs["tanh2"])
         torch.bmm(self._w3_T, bufs["h2_T"], out=bufs["heads"])
         return bufs["logits"], bufs["values"]
 
