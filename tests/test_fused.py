@@ -187,3 +187,28 @@ def test_tanh_rows_is_tanh_to_a_few_float32_ulps():
     loops.tanh_rows(special, out)
     assert np.isnan(out[0, 0, 0]) and out[0, 0, 3] == 0.0
     np.testing.assert_allclose(out[0, 0, 1:3], [1.0, -1.0], rtol=0, atol=6e-8)
+
+
+def test_the_tanh_coefficients_are_tools_fit_tanhs():
+    """The rational tanh's coefficients are what tools/fit_tanh.py derives (rounded to float32),
+    and its float32 evaluation there is the kernel's: the same values bit for bit."""
+    import importlib.util
+    from pathlib import Path
+
+    from crop_marl.rl import fused as loops
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "fit_tanh.py"
+    spec = importlib.util.spec_from_file_location("fit_tanh", path)
+    assert spec is not None and spec.loader is not None
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    p, q, error = tool.fit()
+    assert error < 3e-8
+    kernel_p = [1.0, loops._P1, loops._P2, loops._P3, loops._P4]
+    kernel_q = [1.0, loops._Q1, loops._Q2, loops._Q3, loops._Q4]
+    np.testing.assert_array_equal(np.float32(p), np.float32(kernel_p))
+    np.testing.assert_array_equal(np.float32(q), np.float32(kernel_q))
+    x = np.linspace(-10, 10, 64 * 1000, dtype=np.float32)
+    out = np.ones((1, 1000, 65), dtype=np.float32)
+    loops.tanh_rows(x.reshape(1000, 64), out)
+    np.testing.assert_array_equal(out[0, :, :64].reshape(-1), tool.evaluate_float32(p, q, x))

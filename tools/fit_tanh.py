@@ -48,7 +48,8 @@ def fit(iterations: int = 200) -> tuple[np.ndarray, np.ndarray, float]:
 
 
 def evaluate_float32(p: np.ndarray, q: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """The kernel's arithmetic in numpy float32: clamp, Horner in u, one division, the sign."""
+    """The kernel's arithmetic in numpy float32: clamp, Horner in u, one division, at most 1, the
+    sign."""
     x = x.astype(np.float32)
     a = np.minimum(np.abs(x), np.float32(CLAMP))
     u = a * a * np.float32(1 / CLAMP**2)
@@ -57,7 +58,7 @@ def evaluate_float32(p: np.ndarray, q: np.ndarray, x: np.ndarray) -> np.ndarray:
         num = num * u + np.float32(coef)
     for coef in q[-2::-1]:
         den = den * u + np.float32(coef)
-    return np.copysign(a * num / den, x)
+    return np.copysign(np.minimum(a * num / den, np.float32(1.0)), x)
 
 
 def main() -> None:
