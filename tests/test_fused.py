@@ -212,3 +212,20 @@ def test_the_tanh_coefficients_are_tools_fit_tanhs():
     out = np.ones((1, 1000, 65), dtype=np.float32)
     loops.tanh_rows(x.reshape(1000, 64), out)
     np.testing.assert_array_equal(out[0, :, :64].reshape(-1), tool.evaluate_float32(p, q, x))
+
+
+def test_tanh_rows_of_refuses_arrays_it_would_copy():
+    """tanh_rows_of gives views, both nets' halves of a row to consecutive blocks of rows; a
+    strided array would reshape into a copy that tanh_rows would write in vain, so it is refused."""
+    from crop_marl.rl import fused as loops
+
+    pre = np.arange(2 * 3 * 4, dtype=np.float32).reshape(2, 3, 4)  # (S, n, K·H), K = H = 2
+    out = np.ones((4, 3, 3), dtype=np.float32)  # (K·S, n, H + 1)
+    src, dst = loops.tanh_rows_of(pre, out)
+    assert src.shape == (6, 4) and dst.shape == (2, 6, 3)
+    loops.tanh_rows(src, dst)
+    np.testing.assert_allclose(out[:2, :, :2], np.tanh(pre[..., :2]), atol=3.4e-7)
+    np.testing.assert_allclose(out[2:, :, :2], np.tanh(pre[..., 2:]), atol=3.4e-7)
+    assert (out[..., 2] == 1).all()
+    with pytest.raises(ValueError, match="C-contiguous"):
+        loops.tanh_rows_of(pre[:, ::2], out[:, :2])

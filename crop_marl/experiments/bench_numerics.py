@@ -84,11 +84,9 @@ def measure(setting: str, budget: Budget) -> dict[str, Any]:
     if setting in TRAINED:
         deterministic = "portable" if setting == "portable" else "off"
         if deterministic == "off":
-            from ..rl import fused
-
-            # numba's setup and cache load, once a process (about 1.3 s: a sweep's forkserver
-            # does it once for all its batches), is not the trainer's rate
-            fused.load()
+            # numba's setup and the loops' cache loads, once a process (about 1.3 s: a sweep's
+            # forkserver does them once for all its batches), are not the trainer's rate
+            from ..rl import fused_preload  # noqa: F401 (imported for what it loads)
         figures["steps_per_second"] = batched_sample(8, budget, deterministic=deterministic)[0]
     figures["cpu_capability"] = torch.backends.cpu.get_cpu_capability()
     figures["environment"] = {k: os.environ.get(k) for k in PORTABLE_ENV}

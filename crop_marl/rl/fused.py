@@ -86,6 +86,29 @@ def tanh_rows(src: NDArray[np.float32], dst: NDArray[np.float32]) -> None:
                 out[j] = _tanh(row[j])
 
 
+def tanh_rows_of(
+    pre: NDArray[np.float32], out: NDArray[np.float32]
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """:func:`tanh_rows`'s (src, dst) views of a layer's product and its output.
+
+    Args:
+        pre: (..., K·H) the product, C-contiguous: each row K blocks of H columns (a stack's
+            first layer: both nets' halves, K = 2; or one net's, K = 1).
+        out: (..., H + 1) the output with its bias column, C-contiguous, K times pre's rows:
+            block k of pre's row r goes to out's row k·R + r.
+
+    Raises:
+        ValueError: either is not contiguous (the views would be copies, and tanh_rows would
+            write into a copy).
+    """
+    H = out.shape[-1] - 1
+    src = pre.reshape(-1, pre.shape[-1])
+    dst = out.reshape(pre.shape[-1] // H, src.shape[0], H + 1)
+    if not (np.may_share_memory(src, pre) and np.may_share_memory(dst, out)):
+        raise ValueError("tanh_rows_of needs C-contiguous arrays (a reshape here would copy)")
+    return src, dst
+
+
 @_jit
 def _log_softmax_stats(
     h: NDArray[np.float32], lse: NDArray[np.float32], neg_entropy: NDArray[np.float32]
@@ -368,4 +391,5 @@ __all__ = [
     "ppo_minibatch_grads",
     "rmsprop_step",
     "tanh_rows",
+    "tanh_rows_of",
 ]

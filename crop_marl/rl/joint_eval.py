@@ -95,9 +95,9 @@ def _tanh_with_ones(pre: torch.Tensor) -> torch.Tensor:
     """tanh of (S, n, H), with a last column of ones (the next layer's bias input), as the
     update's forward pass computes it (:func:`crop_marl.rl.fused.tanh_rows`)."""
     S, n, H = pre.shape
-    out = np.ones((1, S * n, H + 1), dtype=np.float32)
-    fused.tanh_rows(pre.numpy().reshape(S * n, H), out)
-    return torch.from_numpy(out.reshape(S, n, H + 1))
+    out = np.ones((S, n, H + 1), dtype=np.float32)
+    fused.tanh_rows(*fused.tanh_rows_of(pre.numpy(), out))
+    return torch.from_numpy(out)
 
 
 def jobs_fit(jobs: list[EvalJob]) -> bool:

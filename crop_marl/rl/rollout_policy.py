@@ -51,12 +51,9 @@ class RolloutPolicy:
         self._h1 = np.ones((2 * S, n, H + 1), dtype=np.float32)  # last column: the bias input
         self._pre2 = np.empty((2 * S, n, H), dtype=np.float32)
         self._h2 = np.ones((2 * S, n, H + 1), dtype=np.float32)
-        # fused.tanh_rows's (rows in, rows out), as in the stack's own forward pass
-        if self.w1v is None:
-            self._tanh1 = (self._pre1.reshape(S * n, 2 * H), self._h1.reshape(2, S * n, H + 1))
-        else:
-            self._tanh1 = (self._pre1.reshape(2 * S * n, H), self._h1.reshape(1, 2 * S * n, H + 1))
-        self._tanh2 = (self._pre2.reshape(2 * S * n, H), self._h2.reshape(1, 2 * S * n, H + 1))
+        # fused.tanh_rows's views, as in the stack's own forward pass
+        self._tanh1 = fused.tanh_rows_of(self._pre1, self._h1)
+        self._tanh2 = fused.tanh_rows_of(self._pre2, self._h2)
 
     def act(
         self,

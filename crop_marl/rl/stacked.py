@@ -316,25 +316,15 @@ class StackedActorCritic:
                 }
             if self.fused:
                 bufs["heads_array"], bufs["dout_array"] = heads.numpy(), dout.numpy()
-                # the tanh loops' (rows in, rows out): the first layers' product, each net's half
-                # a block of H columns (K = 2), or with a critic input of its own the two
-                # products stacked (K = 1); the second layers' (K = 1)
-                if self.C is None:
-                    bufs["tanh1"] = (
-                        pre1.numpy().reshape(S * n, 2 * H),
-                        h1.numpy().reshape(2, S * n, H + 1),
-                    )
-                else:
+                # the tanh loops' views: the first layers' product, both nets' halves side by
+                # side, or with a critic input of its own the two products stacked
+                pre1_tanh = pre1
+                if self.C is not None:
                     with torch.inference_mode(False):
                         bufs["pre1_split"] = torch.empty(2, S, n, H, device=dev)
-                    bufs["tanh1"] = (
-                        bufs["pre1_split"].numpy().reshape(2 * S * n, H),
-                        h1.numpy().reshape(1, 2 * S * n, H + 1),
-                    )
-                bufs["tanh2"] = (
-                    bufs["pre2"].numpy().reshape(2 * S * n, H),
-                    h2.numpy().reshape(1, 2 * S * n, H + 1),
-                )
+                    pre1_tanh = bufs["pre1_split"]
+                bufs["tanh1"] = fused.tanh_rows_of(pre1_tanh.numpy(), h1.numpy())
+                bufs["tanh2"] = fused.tanh_rows_of(bufs["pre2"].numpy(), h2.numpy())
             self._buffers[n] = bufs
         return bufs
 
