@@ -15,6 +15,7 @@ from crop_marl.experiments import claims
 from crop_marl.experiments.claims import (
     A2C,
     ACTION,
+    CROPS,
     FO,
     HELD,
     NOT_HELD,
@@ -425,6 +426,53 @@ def test_a_verdict_that_rests_on_few_seeds_holds_in_some_resamples_only():
     assert abs(c5.held_share - exact) < 0.05
     again = next(c for c in check_all(runs, resamples=1000) if c.id == "C5")
     assert again.held_share == c5.held_share  # seeded: the same report twice
+
+
+def _mazes7_with_fo_generalising_on(good: int, seeds: int) -> list[RunData]:
+    """Mazes7 only, ``seeds`` seeds of every C5 method; FO reaches -10 on Maze7 in its first
+    ``good`` seeds and -100 in the rest, every CROP 38."""
+    runs = []
+    for seed in range(seeds):
+        for m in (*CROPS, FO):
+            final = 38 if m != FO else (-10 if seed < good else -100)
+            runs.append(
+                make_run("Mazes7", m, seed, "Mazes7", "Maze7", 200_000, const(38), const(final))
+            )
+    return runs
+
+
+def test_more_seeds_than_the_papers_say_how_often_eight_of_them_hold_the_claim(monkeypatch):
+    monkeypatch.setattr(claims, "RESAMPLES", 2000)
+    # 32 seeds, FO generalising on 12: FO's Maze7 mean -66.25 <= -50, held. An 8-seed draw
+    # holds it when FO's mean stays <= -50, that is with at most 4 of the 12 good seeds:
+    # the hypergeometric P(X <= 4), X ~ H(32, 12, 8)
+    c5 = next(c for c in check_all(_mazes7_with_fo_generalising_on(12, 32)) if c.id == "C5")
+    assert c5.status == HELD
+    exact = sum(math.comb(12, k) * math.comb(20, 8 - k) for k in range(5)) / math.comb(32, 8)
+    assert 0.8 < exact < 0.95
+    assert abs(c5.paper_seeds_share - exact) < 0.025
+    # with replacement (the bootstrap) the 32 seeds back the verdict more firmly than 8 do
+    assert c5.held_share > exact + 0.05
+    # the paper's 8 seeds, or fewer: nothing to draw, and the table says only the resamples
+    assert all(
+        c.paper_seeds_share is None for c in check_all(_mazes7_with_fo_generalising_on(3, 8))
+    )
+    from crop_marl.experiments.report_tables import claims_table
+
+    row = next(r for r in claims_table([c5]) if r.startswith("| **C5**"))
+    assert f"of resamples; in {c5.paper_seeds_share:.0%} of 8-seed draws)" in row
+
+
+def test_an_eight_seed_draw_takes_distinct_seeds():
+    # 9 seeds, FO generalising on 4: 8 distinct seeds hold 3 or 4 good ones, FO's mean -66.25 or
+    # -55 <= -50, so every draw holds C5; a resample with replacement holds 5+ good draws, and
+    # fails, about a quarter of the time
+    c5 = next(c for c in check_all(_mazes7_with_fo_generalising_on(4, 9)) if c.id == "C5")
+    assert c5.status == HELD and c5.paper_seeds_share == 1.0
+    assert c5.held_share < 0.9
+    # every seed good: FO's mean -10 > -50 in every draw
+    c5 = next(c for c in check_all(_mazes7_with_fo_generalising_on(9, 9)) if c.id == "C5")
+    assert c5.status == NOT_HELD and c5.paper_seeds_share == 0.0
 
 
 def test_the_claims_table_prints_the_share_beside_the_verdict():

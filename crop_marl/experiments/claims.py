@@ -79,6 +79,9 @@ RESAMPLES = 1000
 """Bootstrap resamples of the seeds behind each verdict's share (:func:`held_share`)."""
 RESAMPLE_SEED = 0
 """Seeds the resampling (with the claim's number), so a report made twice gives the same shares."""
+PAPER_SEEDS = 8
+"""Seeds per method in the paper; a run set with more also says how often this many would hold a
+claim (:attr:`ClaimResult.paper_seeds_share`)."""
 
 PAPER_BUDGETS = {"HoleyGrid": 1_000_000, "Mazes7": 200_000, "Maze11": 150_000, "Mazes11": 300_000}
 
@@ -98,6 +101,9 @@ class ClaimResult:
         notes: caveats (a budget other than the paper's, few seeds, missing optional methods).
         held_share: the share of seed resamples in which the claim holds (:func:`held_share`);
             None when not run or not resampled.
+        paper_seeds_share: with more seeds per method than the paper's :data:`PAPER_SEEDS`, the
+            share of draws of that many distinct seeds per method in which the claim holds (how
+            often an 8-seed sweep would hold it); None otherwise.
     """
 
     id: str
@@ -111,6 +117,7 @@ class ClaimResult:
     experiment: str | None = None
     notes: list[str] = field(default_factory=list)
     held_share: float | None = None
+    paper_seeds_share: float | None = None
 
 
 Methods = dict[str, list[RunData]]
@@ -320,20 +327,30 @@ def held_share(
     methods: Methods,
     resamples: int | None = None,
     seed: int = RESAMPLE_SEED,
+    draw: int | None = None,
 ) -> float:
     """The share of ``resamples`` bootstrap resamples of the seeds in which ``claim`` holds.
 
     Each resample draws, for each method of the experiment on its own, as many runs as it has,
-    with replacement, and judges the claim on them as :func:`check` does. The generator is seeded
-    with ``(seed, claim number)``, so the share is the same each time and one claim's does not
-    depend on which others are checked. ``resamples`` None: :data:`RESAMPLES`.
+    with replacement, and judges the claim on them as :func:`check` does. ``draw`` instead draws
+    that many distinct runs of each method (without replacement; a method with fewer keeps all
+    of them): the share of ``draw``-seed sweeps, taken from the measured seeds, that would hold
+    the claim. The generator is seeded with ``(seed, claim number)``, so the share is the same
+    each time and one claim's does not depend on which others are checked. ``resamples`` None:
+    :data:`RESAMPLES`.
     """
     resamples = RESAMPLES if resamples is None else resamples
     number = int(claim.id.lstrip("C")) if claim.id.lstrip("C").isdigit() else 0
     rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, number])))
+
+    def indices(n: int) -> np.ndarray:
+        if draw is None:
+            return rng.integers(0, n, n)
+        return rng.permutation(n)[:draw]
+
     held = 0
     for _ in range(resamples):
-        drawn = {m: [rs[i] for i in rng.integers(0, len(rs), len(rs))] for m, rs in methods.items()}
+        drawn = {m: [rs[i] for i in indices(len(rs))] for m, rs in methods.items()}
         scratch = ClaimResult(claim.id, claim.setting, claim.paper, claim.rule, claim.paper_numbers)
         held += bool(claim.judge(drawn, claim.eval_env, scratch))
     return held / resamples
@@ -356,14 +373,18 @@ def check(claim: Claim, runs: Iterable[RunData], resamples: int | None = None) -
     res.status = HELD if claim.judge(methods, claim.eval_env, res) else NOT_HELD
     if resamples is None or resamples > 0:
         res.held_share = held_share(claim, methods, resamples)
+        if min(len(methods[m]) for m in claim.required) > PAPER_SEEDS:
+            res.paper_seeds_share = held_share(claim, methods, resamples, draw=PAPER_SEEDS)
     budget = max(r.budget for rs in methods.values() for r in rs)
     paper_budget = PAPER_BUDGETS.get(claim.env)
     if paper_budget and budget != paper_budget:
         res.notes.append(f"budget {budget:,} steps, the paper's {paper_budget:,}: not comparable")
     seeds = sorted({len(methods[m]) for m in claim.required})
-    if seeds != [8]:
+    if seeds != [PAPER_SEEDS]:
         count = "/".join(map(str, seeds))
-        res.notes.append(f"{count} seed{'' if seeds == [1] else 's'} per method (the paper: 8)")
+        res.notes.append(
+            f"{count} seed{'' if seeds == [1] else 's'} per method (the paper: {PAPER_SEEDS})"
+        )
     return res
 
 

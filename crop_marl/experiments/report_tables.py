@@ -14,7 +14,7 @@ import numpy as np
 
 # The CLI imports this module for every command and the rl layer imports torch, so
 # imports from crop_marl.rl stay inside the functions that train or load a model.
-from .claims import RESAMPLES, ClaimResult
+from .claims import PAPER_SEEDS, RESAMPLES, ClaimResult
 from .reference import Comparison, compare_final, curve_gap, published_curves
 from .report_figures import plotted_curves
 from .report_runs import eval_labels, label, observation_parts, order_methods
@@ -242,7 +242,10 @@ CLAIMS_INTRO = (
     "or one of its methods has no finished run. Beside each verdict, *holds in N% of "
     f"resamples* is the share of {RESAMPLES:,} bootstrap resamples of the seeds (each "
     "method's seeds drawn with replacement, seeded) in which the claim holds: near 0% or 100% "
-    "other seeds would give the same verdict; in between, the verdict is a toss-up over seeds."
+    "other seeds would give the same verdict; in between, the verdict is a toss-up over seeds. "
+    f"With more than the paper's {PAPER_SEEDS} seeds per method, *in M% of {PAPER_SEEDS}-seed "
+    f"draws* is the share of {RESAMPLES:,} draws of {PAPER_SEEDS} distinct seeds per method in "
+    f"which it holds: how often a sweep of {PAPER_SEEDS} seeds would hold it."
 )
 
 
@@ -272,7 +275,10 @@ def _measured(c: ClaimResult) -> str:
 def _verdict(c: ClaimResult) -> str:
     verdict = {"held": "**held**", "not held": "**not held**"}.get(c.status, c.status)
     if c.held_share is not None:
-        verdict += f" (holds in {c.held_share:.0%} of resamples)"
+        verdict += f" (holds in {c.held_share:.0%} of resamples"
+        if c.paper_seeds_share is not None:
+            verdict += f"; in {c.paper_seeds_share:.0%} of {PAPER_SEEDS}-seed draws"
+        verdict += ")"
     return verdict
 
 
