@@ -36,6 +36,7 @@ from ..rl.checks import path_labels
 from ..rl.rundir import RunDir
 from .claims import check_all
 from .reference import Comparison, published_curves
+from .report_compare import COMPARE_CAPTION, finals_beside
 from .report_figures import (
     UNREADABLE_MODEL,
     experiment_heatmaps,
@@ -61,6 +62,7 @@ from .report_tables import (
 )
 from .results import (
     VALIDATION,
+    RunData,
     group,
     load_run,
     load_runs,
@@ -165,10 +167,13 @@ def build_report(
     unfinished = group(r for r in runs if not r.finished)
     results = check_all(finished)
     others = []
+    other_groups: list[tuple[str, dict[str, dict[str, list[RunData]]]]] = []
     for other in compare:
         other_runs, other_problems = load_runs(other)
         problems += [f"{other}: {p}" for p in other_problems]
-        others.append((_set_name(Path(other)), check_all([r for r in other_runs if r.finished])))
+        other_finished = [r for r in other_runs if r.finished]
+        others.append((_set_name(Path(other)), check_all(other_finished)))
+        other_groups.append((_set_name(Path(other)), group(other_finished)))
     comparisons: list[Comparison] = []
 
     md = [
@@ -229,6 +234,10 @@ def build_report(
             *success_table(methods),
             "",
         ]
+        for name, other_grouped in other_groups:
+            beside = finals_beside(f"`{name}`", methods, other_grouped.get(experiment, {}))
+            if beside:
+                md += [COMPARE_CAPTION.format(name=name), "", *beside, ""]
         rows, found = authors_table(exp_runs[0].env, methods)
         if rows:
             comparisons += found
