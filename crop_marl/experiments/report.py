@@ -146,7 +146,8 @@ def build_report(
 
     ``claims=False`` leaves out the paper's claims (for experiments that are not the paper's).
     ``compare`` names other sweep folders (e.g. the same sweep under another protocol) whose claim
-    verdicts stand beside this one's. ``analysis`` is a Markdown file written by a person (what
+    verdicts stand beside this one's, and whose experiments' finals stand beside each of this
+    one's (:func:`crop_marl.experiments.report_compare.finals_beside`). ``analysis`` is a Markdown file written by a person (what
     the numbers mean), included after the claims as it is. ``arms`` adds one table per shared
     panel with every experiment side by side (an ablation's arms). Runs that cannot be read, and
     ``heatmap_runs`` that are not finished runs, are left out and named in the report's notes
@@ -389,7 +390,8 @@ def add_parser(subparsers: Any) -> None:
         default=None,
         metavar="DIR",
         help="another sweep folder (e.g. the same sweep under the other protocol) whose claim "
-        "verdicts stand beside this one's; repeatable",
+        "verdicts stand beside this one's, and its experiments' final returns beside each of "
+        "this one's with a permutation p-value per gap; repeatable",
     )
     p.add_argument(
         "--arms",
