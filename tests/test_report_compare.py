@@ -65,6 +65,6 @@ def test_finals_beside_gives_a_row_per_method_and_return_both_sets_have():
     assert len(rows) == 4  # head, rule, Radius's Validation and Maze7; FO is only here
     validation, maze7 = rows[2], rows[3]
     assert validation.startswith("| Radius CROP (`radius-ppo`) | Validation | 5 / 5 | 32.0 ± ")
-    assert validation.endswith("| -10.0 | 0.01 |")
+    assert validation.endswith("| -10.0 | 0.008 |")  # 2 / 252, three decimals below 0.1
     assert maze7.endswith("| Maze7 Evaluation | 5 / 5 | 39.0 ± 0.0 | 39.0 ± 0.0 | +0.0 | — |")
     assert finals_beside("x", here, {}) == []

@@ -66,6 +66,13 @@ def _mean_pm(values: list[float]) -> str:
     return f"{mean:.1f}" if len(kept) < 2 else f"{mean:.1f} ± {half:.1f}"
 
 
+def _p(p: float) -> str:
+    """Two decimals, three below 0.1 (so 0.046 and 0.054 are told apart); — for no test."""
+    if math.isnan(p):
+        return "—"
+    return f"{p:.3f}" if p < 0.1 else f"{p:.2f}"
+
+
 def finals_beside(
     name: str, methods: dict[str, list[RunData]], theirs: dict[str, list[RunData]]
 ) -> list[str]:
@@ -90,7 +97,7 @@ def finals_beside(
                     _mean_pm(here),
                     _mean_pm(there),
                     f"{gap:+.1f}",
-                    "—" if math.isnan(p) else f"{p:.2f}",
+                    _p(p),
                 ]
             )
     if not rows:
