@@ -19,7 +19,9 @@ How each claim is made precise (the thresholds are the constants below):
   :data:`RESAMPLES` bootstrap resamples of the seeds (with replacement, each method's seeds of
   the experiment drawn on their own, a generator seeded per claim) in which the claim holds. A
   share near 0 or 1 is a verdict other seeds would repeat; one in between is a coin toss over
-  seeds, which another machine's rounding may toss either way.
+  seeds, which another machine's rounding may toss either way. With more seeds than the paper's
+  8, a second share draws 8 distinct seeds per method instead: how often an 8-seed sweep would
+  hold the claim.
 """
 
 from __future__ import annotations
