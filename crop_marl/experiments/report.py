@@ -147,8 +147,9 @@ def build_report(
     ``claims=False`` leaves out the paper's claims (for experiments that are not the paper's).
     ``compare`` names other sweep folders (e.g. the same sweep under another protocol) whose claim
     verdicts stand beside this one's, and whose experiments' finals stand beside each of this
-    one's (:func:`crop_marl.experiments.report_compare.finals_beside`). ``analysis`` is a Markdown file written by a person (what
-    the numbers mean), included after the claims as it is. ``arms`` adds one table per shared
+    one's (:func:`crop_marl.experiments.report_compare.finals_beside`). ``analysis`` is a Markdown
+    file written by a person (what the numbers mean), included after the claims as it is.
+    ``arms`` adds one table per shared
     panel with every experiment side by side (an ablation's arms). Runs that cannot be read, and
     ``heatmap_runs`` that are not finished runs, are left out and named in the report's notes
     (and passed to ``on_note``).
