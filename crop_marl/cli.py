@@ -37,6 +37,7 @@ EXTRAS = {
     "rich": "train",
     "tqdm": "train",
     "rliable": "train",
+    "scipy": "train",
     "PIL": "train",
     "ray": "ray",
     "pygame": "human",

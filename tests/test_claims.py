@@ -465,14 +465,36 @@ def test_more_seeds_than_the_papers_say_how_often_eight_of_them_hold_the_claim(m
 
 def test_an_eight_seed_draw_takes_distinct_seeds():
     # 9 seeds, FO generalising on 4: 8 distinct seeds hold 3 or 4 good ones, FO's mean -66.25 or
-    # -55 <= -50, so every draw holds C5; a resample with replacement holds 5+ good draws, and
-    # fails, about a quarter of the time
+    # -55 <= -50, so every draw holds C5; a bootstrap resample draws 9 seeds with replacement
+    # and fails with 6+ good ones (FO's mean -100 + 10 k > -50): P(Bin(9, 4/9) >= 6), about 16%
     c5 = next(c for c in check_all(_mazes7_with_fo_generalising_on(4, 9)) if c.id == "C5")
     assert c5.status == HELD and c5.paper_seeds_share == 1.0
     assert c5.held_share < 0.9
     # every seed good: FO's mean -10 > -50 in every draw
     c5 = next(c for c in check_all(_mazes7_with_fo_generalising_on(9, 9)) if c.id == "C5")
     assert c5.status == NOT_HELD and c5.paper_seeds_share == 0.0
+
+
+def test_no_eight_seed_draws_unless_every_required_method_has_more_than_eight_seeds():
+    for seeds in (3, 8):
+        c5 = next(c for c in check_all(_mazes7_with_fo_generalising_on(1, seeds)) if c.id == "C5")
+        assert c5.held_share is not None and c5.paper_seeds_share is None
+    # one required method (Action) at 8 seeds, the others at 32
+    runs = [
+        r
+        for r in _mazes7_with_fo_generalising_on(4, 32)
+        if not (r.method == ACTION and r.seed >= 8)
+    ]
+    c5 = next(c for c in check_all(runs) if c.id == "C5")
+    assert c5.paper_seeds_share is None
+    assert "8/32 seeds per method (the paper: 8)" in c5.notes
+
+
+def test_a_draw_of_no_seeds_is_refused():
+    claim = next(c for c in claims.CLAIMS if c.id == "C5")
+    methods = group(_mazes7_with_fo_generalising_on(1, 9))["Mazes7"]
+    with pytest.raises(ValueError, match="draw must be at least 1 seed per method, got 0"):
+        claims.held_share(claim, methods, draw=0)
 
 
 def test_the_claims_table_prints_the_share_beside_the_verdict():

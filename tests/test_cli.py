@@ -303,7 +303,8 @@ def test_a_command_without_its_extra_says_which_in_one_line(argv: list[str], lin
     # the modules the extra brings, made unimportable in a fresh interpreter
     code = (
         "import sys\n"
-        "for m in ('torch', 'stable_baselines3', 'supersuit', 'pygame'): sys.modules[m] = None\n"
+        "for m in ('torch', 'stable_baselines3', 'supersuit', 'scipy', 'pygame'):\n"
+        "    sys.modules[m] = None\n"
         "from crop_marl.cli import main\n"
         f"sys.exit(main({argv!r}))\n"
     )

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-HEAVY = ("torch", "stable_baselines3", "supersuit", "matplotlib")
+HEAVY = ("torch", "stable_baselines3", "supersuit", "matplotlib", "scipy")
 
 
 def _heavy_modules_after(code: str) -> list[str]:

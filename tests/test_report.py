@@ -495,10 +495,13 @@ def test_report_compares_with_the_authors_and_another_protocol(sweep_dir, tmp_pa
     # the same spec swept again (another trainer) is told apart by its folder
     assert "| Measured (paper_sb3 (spec paper)) | Verdict (paper_sb3 (spec paper)) |" in md
     assert "## Analysis\n\nWhat the numbers mean." in md
+    # 2 seeds a method: no 8-seed draws, and no word of them
+    assert "8-seed draws" not in md
     # each experiment's finals beside the other set's: the copies differ by nothing
     assert "Final returns beside `paper_modern` (the same experiment there)" in md
-    beside = [line for line in md.splitlines() if "| Validation | 2 / 2 |" in line]
-    assert beside and all(re.search(r"\| \+0\.0 \| (1\.00|—) \|$", line) for line in beside), beside
+    # (the same seeds, compared pair by pair; every pair equal, so nothing to test)
+    beside = [line for line in md.splitlines() if "| Validation | 2, paired |" in line]
+    assert beside and all(line.endswith("| +0.0 ± 0.0 | — |") for line in beside), beside
     # the authors' HoleyGrid (Train) curves: FO and Radius compared, with a verdict each
     assert "## Against the authors' published curves" in md
     rows = [line for line in md.splitlines() if line.startswith("| Validation on HoleyGrid |")]

@@ -103,9 +103,9 @@ class ClaimResult:
         notes: caveats (a budget other than the paper's, few seeds, missing optional methods).
         held_share: the share of seed resamples in which the claim holds (:func:`held_share`);
             None when not run or not resampled.
-        paper_seeds_share: with more seeds per method than the paper's :data:`PAPER_SEEDS`, the
-            share of draws of that many distinct seeds per method in which the claim holds (how
-            often an 8-seed sweep would hold it); None otherwise.
+        paper_seeds_share: when every method the claim requires has more seeds than the paper's
+            :data:`PAPER_SEEDS`, the share of draws of that many distinct seeds per method in
+            which the claim holds (how often an 8-seed sweep would hold it); None otherwise.
     """
 
     id: str
@@ -331,7 +331,7 @@ def held_share(
     seed: int = RESAMPLE_SEED,
     draw: int | None = None,
 ) -> float:
-    """The share of ``resamples`` bootstrap resamples of the seeds in which ``claim`` holds.
+    """The share of ``resamples`` resamples of the seeds in which ``claim`` holds.
 
     Each resample draws, for each method of the experiment on its own, as many runs as it has,
     with replacement, and judges the claim on them as :func:`check` does. ``draw`` instead draws
@@ -340,7 +340,12 @@ def held_share(
     the claim. The generator is seeded with ``(seed, claim number)``, so the share is the same
     each time and one claim's does not depend on which others are checked. ``resamples`` None:
     :data:`RESAMPLES`.
+
+    Raises:
+        ValueError: ``draw`` given and below 1.
     """
+    if draw is not None and draw < 1:
+        raise ValueError(f"held_share: draw must be at least 1 seed per method, got {draw}")
     resamples = RESAMPLES if resamples is None else resamples
     number = int(claim.id.lstrip("C")) if claim.id.lstrip("C").isdigit() else 0
     rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, number])))

@@ -48,6 +48,7 @@ from .report_rliable import rliable_section
 from .report_runs import stems
 from .report_tables import (
     CLAIMS_INTRO,
+    DRAWS_INTRO,
     SUCCESS_INTRO,
     arms_section,
     authors_summary,
@@ -149,10 +150,9 @@ def build_report(
     verdicts stand beside this one's, and whose experiments' finals stand beside each of this
     one's (:func:`crop_marl.experiments.report_compare.finals_beside`). ``analysis`` is a Markdown
     file written by a person (what the numbers mean), included after the claims as it is.
-    ``arms`` adds one table per shared
-    panel with every experiment side by side (an ablation's arms). Runs that cannot be read, and
-    ``heatmap_runs`` that are not finished runs, are left out and named in the report's notes
-    (and passed to ``on_note``).
+    ``arms`` adds one table per shared panel with every experiment side by side (an ablation's
+    arms). Runs that cannot be read, and ``heatmap_runs`` that are not finished runs, are left out
+    and named in the report's notes (and passed to ``on_note``).
 
     Returns:
         The path of report.md.
@@ -191,6 +191,9 @@ def build_report(
         md += [software, ""]
     if claims:
         md += ["## The paper's claims", "", CLAIMS_INTRO, ""]
+        every = [*results, *(c for _, rs in others for c in rs)]
+        if any(c.paper_seeds_share is not None for c in every):
+            md += [DRAWS_INTRO, ""]
         if others:
             md += [
                 f"*Measured* and *Verdict* are this report's runs (`{_set_name(root)}`); the "

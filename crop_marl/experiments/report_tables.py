@@ -29,7 +29,9 @@ from .results import (
 )
 
 
-def _pm(values: Sequence[float]) -> str:
+def fmt_mean_ci(values: Sequence[float]) -> str:
+    """``mean ± half-width`` of the 95% t-interval over the finite values (the mean alone for
+    one, — for none)."""
     values = [v for v in values if not math.isnan(v)]
     if not values:
         return "—"
@@ -75,8 +77,8 @@ def experiment_table(
             _pct([r.final(f"{x}/success") for r in runs]) for x in [VALIDATION, *labels]
         )
         walls = [r.wall_per_run for r in runs]
-        row = [f"{label(m)} (`{m}`)", seeds, _pm([r.final(ret(VALIDATION)) for r in runs])]
-        row += [_pm([r.final(ret(x)) for r in runs]) for x in labels]
+        row = [f"{label(m)} (`{m}`)", seeds, fmt_mean_ci([r.final(ret(VALIDATION)) for r in runs])]
+        row += [fmt_mean_ci([r.final(ret(x)) for r in runs]) for x in labels]
         row += [
             _steps(median_steps(steps)),
             f"{reached}/{len(runs)}",
@@ -153,7 +155,7 @@ def arms_section(grouped: dict[str, dict[str, list[RunData]]], order: list[str])
                 if not runs:
                     cells.append("—")
                     continue
-                cell = f"{_pm([r.final(ret(panel)) for r in runs])} ({len(runs)})"
+                cell = f"{fmt_mean_ci([r.final(ret(panel)) for r in runs])} ({len(runs)})"
                 wins = [r.final(f"{panel}/success") for r in runs if r.has(f"{panel}/success")]
                 wins = [w for w in wins if not math.isnan(w)]
                 if wins:
@@ -242,10 +244,12 @@ CLAIMS_INTRO = (
     "or one of its methods has no finished run. Beside each verdict, *holds in N% of "
     f"resamples* is the share of {RESAMPLES:,} bootstrap resamples of the seeds (each "
     "method's seeds drawn with replacement, seeded) in which the claim holds: near 0% or 100% "
-    "other seeds would give the same verdict; in between, the verdict is a toss-up over seeds. "
+    "other seeds would give the same verdict; in between, the verdict is a toss-up over seeds."
+)
+DRAWS_INTRO = (
     f"With more than the paper's {PAPER_SEEDS} seeds per method, *in M% of {PAPER_SEEDS}-seed "
     f"draws* is the share of {RESAMPLES:,} draws of {PAPER_SEEDS} distinct seeds per method in "
-    f"which it holds: how often a sweep of {PAPER_SEEDS} seeds would hold it."
+    f"which the claim holds: how often a sweep of {PAPER_SEEDS} seeds would hold it."
 )
 
 
