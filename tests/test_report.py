@@ -6,6 +6,7 @@ and then work only from their directories.
 
 from __future__ import annotations
 
+import csv
 import importlib.util
 import json
 import math
@@ -30,6 +31,7 @@ from crop_marl.experiments.report import build_report
 from crop_marl.experiments.report_runs import observation_parts, target_threshold
 from crop_marl.experiments.report_tables import authors_table, methods_section, software_line
 from crop_marl.experiments.results import (
+    FINALS_COLUMNS,
     RunData,
     clopper_pearson,
     held_curves,
@@ -495,6 +497,23 @@ def test_report_compares_with_the_authors_and_another_protocol(sweep_dir, tmp_pa
     # the same spec swept again (another trainer) is told apart by its folder
     assert "| Measured (paper_sb3 (spec paper)) | Verdict (paper_sb3 (spec paper)) |" in md
     assert "## Analysis\n\nWhat the numbers mean." in md
+    # the per-seed numbers behind the means, of every set, for readers to recompute them
+    assert "[`finals.csv`](finals.csv)" in md
+    with (out / "finals.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert tuple(rows[0]) == FINALS_COLUMNS
+    runs = [r for r in load_runs(sweep_dir)[0] if r.finished]
+    per_set = sum(1 + len(r.eval_labels) for r in runs)
+    sets = [row["set"] for row in rows]
+    assert len(rows) == 3 * per_set and sets.count("paper_modern") == per_set
+    first = runs[0]
+    row = next(
+        row
+        for row in rows
+        if (row["set"], row["method"], row["seed"], row["env"])
+        == (sets[0], first.method, str(first.seed), "validation")
+    )
+    assert float(row["return"]) == pytest.approx(first.final("validation/return"), rel=1e-5)
     # 2 seeds a method: no 8-seed draws, and no word of them
     assert "8-seed draws" not in md
     # each experiment's finals beside the other set's: the copies differ by nothing

@@ -67,6 +67,7 @@ from .results import (
     group,
     load_run,
     load_runs,
+    write_finals_csv,
 )
 
 CURVE_CAPTION = (
@@ -170,12 +171,15 @@ def build_report(
     results = check_all(finished)
     others = []
     other_groups: list[tuple[str, dict[str, dict[str, list[RunData]]]]] = []
+    finals_sets: list[tuple[str, Sequence[RunData]]] = [(_set_name(root), finished)]
     for other in compare:
         other_runs, other_problems = load_runs(other)
         problems += [f"{other}: {p}" for p in other_problems]
         other_finished = [r for r in other_runs if r.finished]
         others.append((_set_name(Path(other)), check_all(other_finished)))
         other_groups.append((_set_name(Path(other)), group(other_finished)))
+        finals_sets.append((_set_name(Path(other)), other_finished))
+    finals_csv = write_finals_csv(finals_sets, out / "finals.csv")
     comparisons: list[Comparison] = []
 
     md = [
@@ -184,7 +188,9 @@ def build_report(
         *spec_description(root),
         f"Runs in `{root}`: {len(runs)} ({len(finished)} finished, {len(runs) - len(finished)} "
         f"not). Made {time.strftime('%Y-%m-%d %H:%M')} by crop-marl {__version__} from the run "
-        f"directories alone ({', '.join(RunDir.READ_BY_REPORTS)}).",
+        f"directories alone ({', '.join(RunDir.READ_BY_REPORTS)}). Every finished run's final "
+        f"return and success on each env{' (of every set compared)' if compare else ''}: "
+        f"[`{finals_csv.name}`]({finals_csv.name}).",
         "",
     ]
     if software := software_line(runs):

@@ -350,3 +350,31 @@ def load_runs(root: str | Path) -> tuple[list[RunData], list[str]]:
             reason = str(err) if str(run_dir) in str(err) else f"{run_dir}: {err}"
             problems.append(reason)
     return runs, problems
+
+
+FINALS_COLUMNS = ("set", "experiment", "method", "seed", "last_step", "env", "return", "success")
+"""The columns of :func:`write_finals_csv`: one row per run and env it was evaluated on
+(``validation`` first)."""
+
+
+def write_finals_csv(sets: Sequence[tuple[str, Sequence[RunData]]], path: str | Path) -> Path:
+    """Each finished run's final return and success on each env, for every (name, runs) set, as
+    a CSV (:data:`FINALS_COLUMNS`; NaN written empty): the per-seed numbers behind a report's
+    means, for readers who want to recompute them."""
+    import csv
+
+    path = Path(path)
+    with path.open("w", newline="", encoding="utf-8") as f:
+        out = csv.writer(f)
+        out.writerow(FINALS_COLUMNS)
+        for name, runs in sets:
+            for r in sorted(
+                (r for r in runs if r.finished), key=lambda r: (r.experiment, r.method, r.seed)
+            ):
+                for env in (VALIDATION, *r.eval_labels):
+                    values = (r.final(f"{env}/return"), r.final(f"{env}/success"))
+                    cells = ["" if math.isnan(v) else f"{v:.6g}" for v in values]
+                    out.writerow(
+                        [name, r.experiment, r.method, r.seed, int(r.last_step), env, *cells]
+                    )
+    return path
