@@ -463,6 +463,20 @@ def test_more_seeds_than_the_papers_say_how_often_eight_of_them_hold_the_claim(m
     assert f"of resamples; in {c5.paper_seeds_share:.0%} of 8-seed draws)" in row
 
 
+def test_the_claims_section_explains_the_draws_only_where_a_verdict_shows_them():
+    from crop_marl.experiments.report_tables import DRAWS_INTRO, claims_section
+
+    eight = check_all(_mazes7_with_fo_generalising_on(3, 8))
+    many = check_all(_mazes7_with_fo_generalising_on(12, 32))
+    assert DRAWS_INTRO not in claims_section("a", eight)
+    assert DRAWS_INTRO in claims_section("a", many)
+    assert DRAWS_INTRO in claims_section("a", eight, [("b", many)])  # shown in b's column
+    beside = claims_section("a", eight, [("b", many)])
+    assert "this report's runs (`a`); the columns after them are the same claims on `b`." in (
+        " ".join(beside)
+    )
+
+
 def test_an_eight_seed_draw_takes_distinct_seeds():
     # 9 seeds, FO generalising on 4: 8 distinct seeds hold 3 or 4 good ones, FO's mean -66.25 or
     # -55 <= -50, so every draw holds C5; a bootstrap resample draws 9 seeds with replacement

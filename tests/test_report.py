@@ -42,6 +42,7 @@ from crop_marl.experiments.results import (
     read_metrics,
     step_grid,
     t_critical,
+    write_finals_csv,
 )
 from crop_marl.rl.config import RunConfig
 from crop_marl.rl.train import train
@@ -532,6 +533,51 @@ def test_report_compares_with_the_authors_and_another_protocol(sweep_dir, tmp_pa
     assert "Clopper–Pearson" in md
     assert any(line.startswith("| FO (PPO) | ") and "/2 [" in line for line in md.splitlines())
     assert "Grey: the paper authors' published mean curves" in md
+
+
+def test_finals_csv_writes_nan_empty_and_runs_in_order(tmp_path):
+    def run(method: str, seed: int, val: float, shift: float) -> RunData:
+        metrics = {
+            "steps": np.array([0.0, 8192.0]),
+            "validation/return": np.array([-100.0, val]),
+            "validation/success": np.array([0.0, 1.0]),
+            "HoleyGridShift/return": np.array([-100.0, shift]),
+        }
+        return RunData("e", method, seed, "HoleyGrid", metrics, eval_labels=("HoleyGridShift",))
+
+    runs = [
+        run("radius-ppo", 1, 40, 38),
+        run("full-ppo", 0, 42, math.nan),
+        run("radius-ppo", 0, 41, 1),
+    ]
+    unfinished = run("full-ppo", 1, 0, 0)
+    unfinished.finished = False
+    path = write_finals_csv([("a", [*runs, unfinished]), ("b", runs[:1])], tmp_path / "f.csv")
+    with path.open(newline="") as f:
+        rows = [tuple(row) for row in csv.reader(f)]
+    assert rows == [
+        FINALS_COLUMNS,
+        ("a", "e", "full-ppo", "0", "8192", "validation", "42", "1"),
+        ("a", "e", "full-ppo", "0", "8192", "HoleyGridShift", "", ""),
+        ("a", "e", "radius-ppo", "0", "8192", "validation", "41", "1"),
+        ("a", "e", "radius-ppo", "0", "8192", "HoleyGridShift", "1", ""),
+        ("a", "e", "radius-ppo", "1", "8192", "validation", "40", "1"),
+        ("a", "e", "radius-ppo", "1", "8192", "HoleyGridShift", "38", ""),
+        ("b", "e", "radius-ppo", "1", "8192", "validation", "40", "1"),
+        ("b", "e", "radius-ppo", "1", "8192", "HoleyGridShift", "38", ""),
+    ]
+
+
+def test_the_same_folder_twice_is_refused_and_two_of_one_name_are_told_apart(sweep_dir, tmp_path):
+    with pytest.raises(ValueError, match="is given twice"):
+        build_report(sweep_dir, tmp_path / "r", compare=[sweep_dir], heatmaps=False)
+    twin = tmp_path / "elsewhere" / sweep_dir.name
+    shutil.copytree(sweep_dir, twin)
+    out = tmp_path / "r2"
+    md = build_report(sweep_dir, out, compare=[twin], heatmaps=False).read_text()
+    assert f"| Measured ({twin}) | Verdict ({twin}) |" in md
+    with (out / "finals.csv").open(newline="") as f:
+        assert {row["set"] for row in csv.DictReader(f)} == {str(sweep_dir), str(twin)}
 
 
 def test_real_rliable_intervals_are_the_same_whatever_numpys_global_state(tmp_path):

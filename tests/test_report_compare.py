@@ -41,7 +41,8 @@ def test_the_same_seeds_are_compared_pair_by_pair():
 
 
 def test_the_same_values_in_both_sets_get_p_one():
-    assert mean_gap(_seeds([1.0, 5.0, 9.0]), _seeds([9.0, 1.0, 5.0])).p == pytest.approx(1.0)
+    pooled = mean_gap(_seeds([1.0, 5.0, 9.0]), _seeds([9.0, 1.0, 5.0], first=3))
+    assert not pooled.paired and pooled.p == pytest.approx(1.0)
     same = mean_gap(_seeds([1.0, 5.0, 9.0]), _seeds([1.0, 5.0, 9.0]))
     assert same.paired and same.gap == 0.0 and math.isnan(same.p)  # no pair to swap
 
@@ -49,8 +50,11 @@ def test_the_same_values_in_both_sets_get_p_one():
 def test_sets_drawn_from_one_distribution_fall_below_005_one_time_in_twenty():
     rng = np.random.default_rng(7)
     pairs = [(rng.normal(35, 6, 32), rng.normal(35, 6, 32)) for _ in range(200)]
-    rate = np.mean([mean_gap(_seeds(a), _seeds(b), permutations=999).p < 0.05 for a, b in pairs])
-    assert 0.02 <= rate <= 0.09  # 5% ± 3 standard errors of 200 draws
+    for first in (0, 32):  # the same seeds (paired) and other seeds (pooled)
+        gaps = [mean_gap(_seeds(a), _seeds(b, first), permutations=999) for a, b in pairs]
+        assert all(g.paired == (first == 0) for g in gaps)
+        rate = np.mean([g.p < 0.05 for g in gaps])
+        assert 0.02 <= rate <= 0.09  # 5% ± 3 standard errors of 200 draws
     a, b = pairs[0]
     assert mean_gap(_seeds(a), _seeds(b + 10)).p < 0.001  # a gap of 1.7 standard deviations
 
@@ -65,6 +69,8 @@ def test_nans_are_left_out_and_too_few_values_give_nan():
     assert one.gap == -1.5 and math.isnan(one.p) and math.isnan(one.half)
     assert math.isnan(mean_gap(_seeds([2.0, 2.0]), _seeds([2.0, 2.0], first=2)).p)
     assert mean_gap({}, _seeds([1.0, 2.0])).n_here == 0
+    infinite = mean_gap(_seeds([1.0, math.inf, 2.0, 3.0]), _seeds([1.0, 2.0, 3.0], first=4))
+    assert infinite.n_here == 3 and infinite.gap == 0.0
 
 
 def _runs(method: str, finals: list[float], maze7: list[float], first: int = 0) -> list[RunData]:

@@ -47,13 +47,11 @@ from .report_figures import (
 from .report_rliable import rliable_section
 from .report_runs import stems
 from .report_tables import (
-    CLAIMS_INTRO,
-    DRAWS_INTRO,
     SUCCESS_INTRO,
     arms_section,
     authors_summary,
     authors_table,
-    claims_table,
+    claims_section,
     experiment_table,
     methods_section,
     not_evaluable,
@@ -132,6 +130,21 @@ def _set_name(root: Path) -> str:
     return root.name if spec == root.name else f"{root.name} (spec {spec})"
 
 
+def _set_names(roots: Sequence[Path]) -> list[str]:
+    """:func:`_set_name` of each sweep folder; a name two folders share becomes their paths as
+    given, so that no two columns (or finals.csv sets) read alike.
+
+    Raises:
+        ValueError: the same folder given twice.
+    """
+    seen = [r.resolve() for r in roots]
+    twice = next((r for i, r in enumerate(roots) if seen[i] in seen[:i]), None)
+    if twice is not None:
+        raise ValueError(f"report: {twice} is given twice (as the report's folder or --compare)")
+    names = [_set_name(r) for r in roots]
+    return [str(r) if names.count(n) > 1 else n for r, n in zip(roots, names, strict=True)]
+
+
 def build_report(
     root: str | Path,
     out: str | Path | None = None,
@@ -162,6 +175,7 @@ def build_report(
         FileNotFoundError: no run directories under ``root``.
     """
     root = Path(root)
+    own_name, *other_names = _set_names([root, *map(Path, compare)])
     out = Path(out) if out is not None else root / "report"
     out.mkdir(parents=True, exist_ok=True)
     runs, problems = load_runs(root)
@@ -171,14 +185,14 @@ def build_report(
     results = check_all(finished)
     others = []
     other_groups: list[tuple[str, dict[str, dict[str, list[RunData]]]]] = []
-    finals_sets: list[tuple[str, Sequence[RunData]]] = [(_set_name(root), finished)]
-    for other in compare:
+    finals_sets: list[tuple[str, Sequence[RunData]]] = [(own_name, finished)]
+    for other, name in zip(compare, other_names, strict=True):
         other_runs, other_problems = load_runs(other)
         problems += [f"{other}: {p}" for p in other_problems]
         other_finished = [r for r in other_runs if r.finished]
-        others.append((_set_name(Path(other)), check_all(other_finished)))
-        other_groups.append((_set_name(Path(other)), group(other_finished)))
-        finals_sets.append((_set_name(Path(other)), other_finished))
+        others.append((name, check_all(other_finished)))
+        other_groups.append((name, group(other_finished)))
+        finals_sets.append((name, other_finished))
     finals_csv = write_finals_csv(finals_sets, out / "finals.csv")
     comparisons: list[Comparison] = []
 
@@ -196,19 +210,7 @@ def build_report(
     if software := software_line(runs):
         md += [software, ""]
     if claims:
-        md += ["## The paper's claims", "", CLAIMS_INTRO, ""]
-        every = [*results, *(c for _, rs in others for c in rs)]
-        if any(c.paper_seeds_share is not None for c in every):
-            md += [DRAWS_INTRO, ""]
-        if others:
-            md += [
-                f"*Measured* and *Verdict* are this report's runs (`{_set_name(root)}`); the "
-                "columns after them are the same claims on "
-                + ", ".join(f"`{name}`" for name, _ in others)
-                + ".",
-                "",
-            ]
-        md += [*claims_table(results, others), ""]
+        md += claims_section(own_name, results, others)
     if analysis is not None:
         md += [Path(analysis).read_text(encoding="utf-8").rstrip(), ""]
     if arms:

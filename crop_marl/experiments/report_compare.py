@@ -76,7 +76,7 @@ def _welch_half(a: NDArray[np.float64], b: NDArray[np.float64]) -> float:
 def mean_gap(
     here: Mapping[int, float], there: Mapping[int, float], permutations: int = PERMUTATIONS
 ) -> Gap:
-    """The gap between two sets' finals, each given as seed → final (NaNs left out).
+    """The gap between two sets' finals, each given as seed → final (non-finite ones left out).
 
     Paired when both sides have finite finals for exactly the same seeds (at least 2); pooled
     otherwise. ``p`` and ``half`` are NaN with fewer than 2 values on a side; ``p`` is NaN too when
@@ -84,8 +84,8 @@ def mean_gap(
     """
     from scipy.stats import permutation_test  # the train extra's; the CLI imports this module
 
-    a_by_seed = {s: float(v) for s, v in here.items() if not math.isnan(v)}
-    b_by_seed = {s: float(v) for s, v in there.items() if not math.isnan(v)}
+    a_by_seed = {s: float(v) for s, v in here.items() if math.isfinite(v)}
+    b_by_seed = {s: float(v) for s, v in there.items() if math.isfinite(v)}
     paired = len(a_by_seed) >= 2 and a_by_seed.keys() == b_by_seed.keys()
     seeds = sorted(a_by_seed)
     a = np.array([a_by_seed[s] for s in seeds] if paired else list(a_by_seed.values()))
@@ -130,10 +130,12 @@ def _gap_cell(g: Gap) -> str:
 def finals_beside(
     name: str, methods: dict[str, list[RunData]], theirs: dict[str, list[RunData]]
 ) -> list[str]:
-    """Markdown rows: one per method and return (Validation, then each evaluating env) that both
-    ``methods`` and ``theirs`` (the other set, called ``name``) have, with both means ± 95%
-    t-intervals over seeds, the gap with its interval and its permutation p-value
-    (:func:`mean_gap`). Empty when they share none."""
+    """Markdown rows of each method's finals here beside ``theirs`` (the set called ``name``).
+
+    One row per method and return (Validation, then each evaluating env) both sets have: both
+    means ± 95% t-intervals over seeds, the gap with its interval and its permutation p-value
+    (:func:`mean_gap`). Empty when they share none.
+    """
     head = ["Method", "Return", "Seeds", "Here", name, "Gap", "p"]
     rows = []
     for m in order_methods([m for m in methods if m in theirs]):

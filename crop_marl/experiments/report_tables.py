@@ -306,6 +306,25 @@ def claims_table(
     return rows
 
 
+def claims_section(
+    name: str, results: list[ClaimResult], others: Sequence[tuple[str, list[ClaimResult]]] = ()
+) -> list[str]:
+    """The report's claims section: its heading, how to read it (the 8-seed draws explained only
+    where a verdict shows them), and :func:`claims_table` of ``results`` (the set called
+    ``name``) with ``others`` beside them."""
+    md = ["## The paper's claims", "", CLAIMS_INTRO, ""]
+    every = [*results, *(c for _, rs in others for c in rs)]
+    if any(c.paper_seeds_share is not None for c in every):
+        md += [DRAWS_INTRO, ""]
+    if others:
+        md += [
+            f"*Measured* and *Verdict* are this report's runs (`{name}`); the columns after "
+            "them are the same claims on " + ", ".join(f"`{n}`" for n, _ in others) + ".",
+            "",
+        ]
+    return [*md, *claims_table(results, others), ""]
+
+
 def protocol_line(methods: dict[str, list[RunData]]) -> str:
     runs = [r for rs in methods.values() for r in rs]
     r0 = runs[0]

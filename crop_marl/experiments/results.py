@@ -21,6 +21,7 @@ Conventions:
 
 from __future__ import annotations
 
+import csv
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -358,11 +359,12 @@ FINALS_COLUMNS = ("set", "experiment", "method", "seed", "last_step", "env", "re
 
 
 def write_finals_csv(sets: Sequence[tuple[str, Sequence[RunData]]], path: str | Path) -> Path:
-    """Each finished run's final return and success on each env, for every (name, runs) set, as
-    a CSV (:data:`FINALS_COLUMNS`; NaN written empty): the per-seed numbers behind a report's
-    means, for readers who want to recompute them."""
-    import csv
+    """Write each finished run's final return and success per env, of every (name, runs) set.
 
+    A CSV of :data:`FINALS_COLUMNS` (NaN written empty), runs in (experiment, method, seed) order
+    within each set: the per-seed numbers behind a report's means, for readers who want to
+    recompute them. Returns ``path``.
+    """
     path = Path(path)
     with path.open("w", newline="", encoding="utf-8") as f:
         out = csv.writer(f)
