@@ -183,17 +183,14 @@ def build_report(
     grouped = group(finished)
     unfinished = group(r for r in runs if not r.finished)
     results = check_all(finished)
-    others = []
-    other_groups: list[tuple[str, dict[str, dict[str, list[RunData]]]]] = []
-    finals_sets: list[tuple[str, Sequence[RunData]]] = [(own_name, finished)]
+    other_sets: list[tuple[str, list[RunData]]] = []  # (name, finished runs) of each --compare
     for other, name in zip(compare, other_names, strict=True):
         other_runs, other_problems = load_runs(other)
         problems += [f"{other}: {p}" for p in other_problems]
-        other_finished = [r for r in other_runs if r.finished]
-        others.append((name, check_all(other_finished)))
-        other_groups.append((name, group(other_finished)))
-        finals_sets.append((name, other_finished))
-    finals_csv = write_finals_csv(finals_sets, out / "finals.csv")
+        other_sets.append((name, [r for r in other_runs if r.finished]))
+    others = [(name, check_all(rs)) for name, rs in other_sets]
+    other_groups = [(name, group(rs)) for name, rs in other_sets]
+    finals_csv = write_finals_csv([(own_name, finished), *other_sets], out / "finals.csv")
     comparisons: list[Comparison] = []
 
     md = [

@@ -30,8 +30,8 @@ from .results import (
 
 
 def fmt_mean_ci(values: Sequence[float]) -> str:
-    """``mean ± half-width`` of the 95% t-interval over the finite values (the mean alone for
-    one, — for none)."""
+    """``mean ± half-width`` of the 95% t-interval over the values that are not NaN (the mean
+    alone for one, — for none)."""
     values = [v for v in values if not math.isnan(v)]
     if not values:
         return "—"

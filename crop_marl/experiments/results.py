@@ -374,7 +374,7 @@ def write_finals_csv(sets: Sequence[tuple[str, Sequence[RunData]]], path: str | 
                 (r for r in runs if r.finished), key=lambda r: (r.experiment, r.method, r.seed)
             ):
                 for env in (VALIDATION, *r.eval_labels):
-                    values = (r.final(f"{env}/return"), r.final(f"{env}/success"))
+                    values = (r.final(ret(env)), r.final(f"{env}/success"))
                     cells = ["" if math.isnan(v) else f"{v:.6g}" for v in values]
                     out.writerow(
                         [name, r.experiment, r.method, r.seed, int(r.last_step), env, *cells]
